@@ -1,0 +1,217 @@
+"""Replay buffer that stores each env step once, in JAX.
+
+Hand-written rather than flashbax: CPIG needs (a) each transition's discounted return-to-go, filled in
+when its episode ends (across auto-resets), (b) per-agent observation histories rebuilt at sampling time
+and cut at episode starts, and (c) next observations taken from the following slot rather than stored a
+second time. Flashbax's item/trajectory buffers store what they are given and have no hook for (a)-(c).
+
+Layout (per seed): arrays of shape [capacity_per_env, n_envs, ...], written together at `head`.
+- `global_state[t]` is the state the action at t was taken in; agent observations are rebuilt from it
+  through the env's `obs_index` (or stored in `obs` when the env's observations are not slices of it).
+- The next state of slot t is slot t+1, except at a time-limit truncation, where the reached (pre-reset)
+  state lives in a small side table `final_state`, referenced by `final_ref[t]`. Truncations are at least
+  one episode apart, so `capacity / episode_length + 1` side slots per env can never be overwritten while a
+  slot that refers to them is alive. Terminal steps need no next state (their bootstrap is zeroed).
+- `returns_to_go[t]` is -inf until the episode of t ends, so it never passes R >= Q before it is known.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs.core import MultiAgentEnv, TimeStep
+
+NOT_YET = -jnp.inf  # returns_to_go of a transition whose episode has not ended yet
+
+
+@struct.dataclass
+class BufferState:
+    global_state: jax.Array  # [C, E, state_dim]
+    obs: jax.Array  # [C, E, n_agents, obs_dim], or [C, E, 0] when rebuilt from global_state
+    actions: jax.Array  # [C, E, n_agents, act_dim]
+    reward: jax.Array  # [C, E]
+    terminal: jax.Array  # [C, E] bool
+    truncated: jax.Array  # [C, E] bool
+    t_in_episode: jax.Array  # [C, E] int32, env step index of t within its episode
+    returns_to_go: jax.Array  # [C, E] float32
+    final_ref: jax.Array  # [C, E] int32, side-table row of the reached state where truncated
+    final_state: jax.Array  # [S, E, state_dim]
+    final_obs: jax.Array  # [S, E, n_agents, obs_dim] or [S, E, 0]
+    final_head: jax.Array  # [E] int32, next side-table row per env
+    head: jax.Array  # [] int32, next slot to write
+    size: jax.Array  # [] int32, slots written so far (<= C)
+
+
+@struct.dataclass
+class Batch:
+    obs_history: jax.Array  # [B, n_agents, h, obs_dim], zero before the episode start
+    next_obs_history: jax.Array  # [B, n_agents, h, obs_dim]
+    global_state: jax.Array  # [B, state_dim]
+    next_global_state: jax.Array  # [B, state_dim]
+    actions: jax.Array  # [B, n_agents, act_dim]
+    reward: jax.Array  # [B]
+    terminal: jax.Array  # [B] bool
+    truncated: jax.Array  # [B] bool
+    returns_to_go: jax.Array  # [B]
+
+    @property
+    def obs(self) -> jax.Array:
+        return self.obs_history[..., -1, :]
+
+    @property
+    def next_obs(self) -> jax.Array:
+        return self.next_obs_history[..., -1, :]
+
+
+class ReplayBuffer(NamedTuple):
+    """Pure functions bound to static sizes (flashbax style)."""
+
+    init: callable
+    add: callable
+    sample: callable
+    capacity_per_env: int
+    n_envs: int
+    bytes_per_seed: int
+
+
+def discounted_returns(rewards: jax.Array, gamma: jax.Array) -> jax.Array:
+    """Reverse discounted cumulative sum along axis 0: R_t = r_t + gamma R_{t+1}, over the whole window."""
+
+    def combine(later, earlier):  # elements are affine maps x -> a x + b applied from the end
+        a_l, b_l = later
+        a_e, b_e = earlier
+        return a_l * a_e, b_e + a_e * b_l
+
+    a = jnp.broadcast_to(gamma, rewards.shape).astype(rewards.dtype)
+    _, returns = jax.lax.associative_scan(combine, (a, rewards), reverse=True)
+    return returns
+
+
+def make_replay_buffer(env: MultiAgentEnv, buffer_size: int, n_envs: int, history_len: int) -> ReplayBuffer:
+    """Bind sizes and return the buffer's pure functions. Sizes are checked here, not inside a trace."""
+    capacity = buffer_size // n_envs
+    length = env.episode_length
+    if capacity < 2 * length:
+        raise ValueError(f"buffer holds {capacity} steps per env; need >= 2 episodes = {2 * length}")
+    if history_len < 1:
+        raise ValueError(f"history_len={history_len}: must be >= 1")
+    side = capacity // length + 2
+    store_obs = env.obs_index is None
+    n_agents, obs_dim, act_dim, state_dim = env.n_agents, env.obs_dim, env.act_dim, env.state_dim
+    obs_shape = (n_agents, obs_dim) if store_obs else (0,)
+
+    def init() -> BufferState:
+        zeros = lambda *shape, dtype=jnp.float32: jnp.zeros(shape, dtype)
+        return BufferState(
+            global_state=zeros(capacity, n_envs, state_dim),
+            obs=zeros(capacity, n_envs, *obs_shape),
+            actions=zeros(capacity, n_envs, n_agents, act_dim),
+            reward=zeros(capacity, n_envs),
+            terminal=zeros(capacity, n_envs, dtype=bool),
+            truncated=zeros(capacity, n_envs, dtype=bool),
+            t_in_episode=zeros(capacity, n_envs, dtype=jnp.int32),
+            returns_to_go=jnp.full((capacity, n_envs), NOT_YET, jnp.float32),
+            final_ref=zeros(capacity, n_envs, dtype=jnp.int32),
+            final_state=zeros(side, n_envs, state_dim),
+            final_obs=zeros(side, n_envs, *obs_shape),
+            final_head=zeros(n_envs, dtype=jnp.int32),
+            head=jnp.zeros((), jnp.int32),
+            size=jnp.zeros((), jnp.int32),
+        )
+
+    def add(
+        buf: BufferState,
+        global_state: jax.Array,  # [E, state_dim]: state the actions were taken in
+        obs: jax.Array,  # [E, n_agents, obs_dim]: its observations
+        t_in_episode: jax.Array,  # [E]
+        actions: jax.Array,  # [E, n_agents, act_dim]
+        timestep: TimeStep,  # batched over E: the step's outcome
+        gamma: jax.Array,
+    ) -> BufferState:
+        """Write one vector step and fill returns-to-go of the episodes it ended."""
+        h = buf.head
+        truncated = timestep.truncated
+        rows = jnp.arange(n_envs)
+        side_row = buf.final_head
+        final_state = buf.final_state.at[side_row, rows].set(
+            jnp.where(truncated[:, None], timestep.final_global_state, buf.final_state[side_row, rows])
+        )
+        final_obs = buf.final_obs
+        if store_obs:
+            keep = buf.final_obs[side_row, rows]
+            final_obs = final_obs.at[side_row, rows].set(jnp.where(truncated[:, None, None], timestep.final_obs, keep))
+        buf = buf.replace(
+            global_state=buf.global_state.at[h].set(global_state),
+            obs=buf.obs.at[h].set(obs) if store_obs else buf.obs,
+            actions=buf.actions.at[h].set(actions),
+            reward=buf.reward.at[h].set(timestep.reward),
+            terminal=buf.terminal.at[h].set(timestep.terminal),
+            truncated=buf.truncated.at[h].set(truncated),
+            t_in_episode=buf.t_in_episode.at[h].set(t_in_episode.astype(jnp.int32)),
+            returns_to_go=buf.returns_to_go.at[h].set(NOT_YET),
+            final_ref=buf.final_ref.at[h].set(side_row),
+            final_state=final_state,
+            final_obs=final_obs,
+            final_head=jnp.where(truncated, (side_row + 1) % side, side_row),
+        )
+        buf = _fill_returns(buf, timestep.done, t_in_episode, gamma)
+        return buf.replace(head=(h + 1) % capacity, size=jnp.minimum(buf.size + 1, capacity))
+
+    def _fill_returns(buf: BufferState, done: jax.Array, t_last: jax.Array, gamma: jax.Array) -> BufferState:
+        # Window of the last `length` slots, oldest first; slot `head` is the step just written.
+        back = jnp.arange(length - 1, -1, -1)  # steps back from head, oldest first
+        slots = (buf.head - back) % capacity
+        rewards = buf.reward[slots]  # [L, E]
+        in_episode = back[:, None] <= t_last[None, :]  # [L, E]
+        returns = discounted_returns(jnp.where(in_episode, rewards, 0.0), gamma)
+        write = jnp.logical_and(in_episode, done[None, :])
+        return buf.replace(returns_to_go=buf.returns_to_go.at[slots].set(jnp.where(write, returns, buf.returns_to_go[slots])))
+
+    def observations(states: jax.Array, stored_obs: jax.Array) -> jax.Array:
+        return stored_obs if store_obs else env.obs_from_global(states)
+
+    def sample(buf: BufferState, key: jax.Array, batch_size: int) -> Batch:
+        """Uniform over written slots except the newest (whose next slot is not written yet)."""
+        env_key, back_key = jax.random.split(key)
+        col = jax.random.randint(env_key, (batch_size,), 0, n_envs)
+        # Once the buffer has wrapped, skip the oldest history_len - 1 slots too: their history slots now hold
+        # the newest data.
+        limit = jnp.where(buf.size < capacity, buf.size, buf.size - history_len + 1)
+        back = jax.random.randint(back_key, (batch_size,), 1, jnp.maximum(limit, 2))
+        t = (buf.head - 1 - back) % capacity
+        t_ep = buf.t_in_episode[t, col]
+        terminal, truncated = buf.terminal[t, col], buf.truncated[t, col]
+        # History: times t-h+1 .. t+1 (h + 1 slots); entry j is at offset j - (h - 1) from t.
+        offsets = jnp.arange(-(history_len - 1), 2)
+        slots = (t[:, None] + offsets[None, :]) % capacity  # [B, h+1]
+        states = buf.global_state[slots, col[:, None]]  # [B, h+1, S]
+        stored = buf.obs[slots, col[:, None]]
+        final_row = buf.final_ref[t, col]
+        final_state = buf.final_state[final_row, col]
+        next_state = jnp.where(truncated[:, None], final_state, states[:, -1])
+        states = states.at[:, -1].set(next_state)
+        obs = observations(states, stored)  # [B, h+1, n_agents, obs_dim]
+        if store_obs:
+            obs = obs.at[:, -1].set(jnp.where(truncated[:, None, None], buf.final_obs[final_row, col], obs[:, -1]))
+        # Entry j (time t + offsets[j]) belongs to the episode of t when -offsets[j] <= t_in_episode[t].
+        valid = (-offsets)[None, :] <= t_ep[:, None]  # [B, h+1]
+        obs = jnp.where(valid[:, :, None, None], obs, 0.0)
+        obs = jnp.swapaxes(obs, 1, 2)  # [B, n_agents, h+1, obs_dim]
+        return Batch(
+            obs_history=obs[:, :, :-1],
+            next_obs_history=obs[:, :, 1:],
+            global_state=states[:, -2],
+            next_global_state=next_state,
+            actions=buf.actions[t, col],
+            reward=buf.reward[t, col],
+            terminal=terminal,
+            truncated=truncated,
+            returns_to_go=buf.returns_to_go[t, col],
+        )
+
+    nbytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(jax.eval_shape(init)))
+    return ReplayBuffer(init, add, sample, capacity, n_envs, nbytes)

@@ -1,0 +1,224 @@
+"""Run configuration: one frozen, typed dataclass, validated eagerly (before anything is compiled).
+
+`Config` holds static settings (shapes, counts, names) and the defaults of the float hyperparameters;
+`HParams` holds the float hyperparameters as traced arrays, so a sweep over them is one more vmap.
+`paper_config(env, reward)` gives the paper's settings for an environment family.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax.numpy as jnp
+from flax import struct
+
+ALGOS = ("cpig", "cpig_wo_cp", "cpig_wo_ig", "cpig_wo_sr", "cpig_dm", "cpig_dpm", "hatd3", "hasac", "mappo")
+MPE_ENVS = ("navigation", "reference")
+
+
+class ConfigError(ValueError):
+    """A config field has a value outside its allowed range; the message names field, value and range."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    # --- what to run ---
+    env: str = "navigation"  # registered env name (envs.registered())
+    reward: str = "dense"  # "dense" | "sparse"
+    algo: str = "cpig"  # one of ALGOS
+    env_options: tuple[tuple[str, Any], ...] = ()  # extra keyword options for envs.make, as (key, value) pairs
+    seed: int = 0  # first seed; seeds are seed, seed+1, ..., seed+n_seeds-1
+    n_seeds: int = 1  # seeds run side by side in one vmapped program
+    # --- loop (counts are env steps per seed) ---
+    total_steps: int = 2_000_000  # env steps per seed
+    n_envs: int = 10  # parallel training envs per seed; one iteration steps each once
+    updates_per_step: int = 10  # gradient updates per iteration (n_envs keeps Algorithm 1's 1 update per env step)
+    warmup_steps: int = 10_000  # random actions, no updates, until this many env steps (rounded up to a chunk)
+    eval_every: int = 1_000  # env steps between evaluations; one jitted chunk per evaluation
+    eval_episodes: int = 20  # evaluation episodes (run in parallel), mask on, no exploration noise
+    # --- replay ---
+    buffer_size: int = 1_000_000  # transitions per seed (split evenly over n_envs)
+    batch_size: int = 256  # transitions per gradient update
+    history_len: int = 4  # observations per agent history fed to the intention encoder
+    # --- networks ---
+    actor_hidden: int = 256  # F_theta width (3-layer MLP, Mish)
+    actor_layers: int = 3
+    critic_hidden: tuple[int, ...] = (256, 256, 256)  # twin critic MLP (Mish)
+    code_dim: int = 128  # m, intention code size
+    n_codes: int = 5  # K, codebook size
+    encoder_hidden: int = 128
+    decoder_hidden: tuple[int, ...] = (256, 256)
+    # --- consistency model (CPQL) ---
+    sigma_data: float = 0.5
+    eps: float = 0.002
+    T: float = 80.0
+    rho: float = 7.0
+    n_boundaries: int = 40  # M
+    sample_steps: int = 1  # consistency sampling steps when acting (1 = one-step generation)
+    ref_weighting: str = "uniform"  # lambda(tau) in eq. 12: "uniform" | "karras"
+    q_normalize: bool = True  # divide the policy loss by stop_grad(mean |Q|) (CPQL/TD3+BC style) (choice)
+    grad_clip: float = 2.0  # global-norm gradient clip [CPQL]
+    dead_code_threshold: float = 0.0  # restart codes whose EMA count falls below this (0 = off)
+    # --- float hyperparameters: defaults of HParams (sweepable) ---
+    actor_lr: float = 5e-4
+    critic_lr: float = 5e-4
+    intention_lr: float = 5e-4
+    gamma: float = 0.99
+    tau: float = 0.005  # polyak rate of the critic targets
+    policy_ema_decay: float = 0.995  # decay of f_theta_ema (reference target and TD target actions)
+    eta: float = 1.0  # weight of the policy (Q) loss
+    alpha: float = 0.05  # weight of the self-reference loss
+    beta: float = 0.2  # commitment weight
+    vq_decay: float = 0.99  # EMA decay of the codebook (mu = 1 - decay)
+    mask_keep_prob: float = 0.8  # P(M = 1) during training (choice; see SPEC 1.4)
+    exploration_noise: float = 0.1  # std of Gaussian noise added to training actions (choice)
+
+    @property
+    def env_kwargs(self) -> dict[str, Any]:
+        return dict(self.env_options)
+
+    @property
+    def iters_per_chunk(self) -> int:
+        return self.eval_every // self.n_envs
+
+    @property
+    def n_chunks(self) -> int:
+        return math.ceil(self.total_steps / self.eval_every)
+
+    @property
+    def warmup_chunks(self) -> int:
+        return math.ceil(self.warmup_steps / self.eval_every)
+
+    def replace(self, **changes: Any) -> Config:
+        return dataclasses.replace(self, **changes)
+
+
+SWEEPABLE = (
+    "actor_lr", "critic_lr", "intention_lr", "gamma", "tau", "policy_ema_decay", "eta", "alpha", "beta",
+    "vq_decay", "mask_keep_prob", "exploration_noise",
+)  # fmt: skip
+
+
+@struct.dataclass
+class HParams:
+    """Float hyperparameters as arrays (scalars per seed; a sweep stacks them on a leading axis)."""
+
+    actor_lr: jnp.ndarray
+    critic_lr: jnp.ndarray
+    intention_lr: jnp.ndarray
+    gamma: jnp.ndarray
+    tau: jnp.ndarray
+    policy_ema_decay: jnp.ndarray
+    eta: jnp.ndarray
+    alpha: jnp.ndarray
+    beta: jnp.ndarray
+    vq_decay: jnp.ndarray
+    mask_keep_prob: jnp.ndarray
+    exploration_noise: jnp.ndarray
+
+
+def make_hparams(config: Config, **overrides: float) -> HParams:
+    """HParams from the config's defaults, with `overrides` (name -> float) applied."""
+    unknown = sorted(set(overrides) - set(SWEEPABLE))
+    if unknown:
+        raise ConfigError(f"not sweepable: {', '.join(unknown)}; sweepable fields: {', '.join(SWEEPABLE)}")
+    values = {name: overrides.get(name, getattr(config, name)) for name in SWEEPABLE}
+    for name, value in values.items():
+        _check_hparam(name, value)
+    return HParams(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
+
+
+_UNIT_OPEN = ("gamma", "tau", "policy_ema_decay", "vq_decay")  # must lie in (0, 1)
+
+
+def _check_hparam(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ConfigError(f"{name}={value!r}: must be a finite number")
+    if name in _UNIT_OPEN and not 0.0 < value < 1.0:
+        raise ConfigError(f"{name}={value!r}: must lie in (0, 1)")
+    if name == "mask_keep_prob" and not 0.0 <= value <= 1.0:
+        raise ConfigError(f"{name}={value!r}: must lie in [0, 1]")
+    if name.endswith("_lr") and not value > 0.0:
+        raise ConfigError(f"{name}={value!r}: must be > 0")
+    if name in ("eta", "alpha", "beta", "exploration_noise") and value < 0.0:
+        raise ConfigError(f"{name}={value!r}: must be >= 0")
+
+
+def _positive_int(config: Config, *names: str) -> None:
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ConfigError(f"{name}={value!r}: must be an integer >= 1")
+
+
+def validate(config: Config) -> Config:
+    """Raise ConfigError naming the first bad field; return the config unchanged when it is valid."""
+    import envs  # local: keep config importable without the env packages loaded
+
+    if config.env not in envs.registered():
+        raise ConfigError(f"env={config.env!r}: unknown; allowed: {', '.join(envs.registered())}")
+    if config.reward not in envs.REWARD_TYPES:
+        raise ConfigError(f"reward={config.reward!r}: allowed: {', '.join(envs.REWARD_TYPES)}")
+    if config.algo not in ALGOS:
+        raise ConfigError(f"algo={config.algo!r}: allowed: {', '.join(ALGOS)}")
+    _positive_int(
+        config, "n_seeds", "total_steps", "n_envs", "updates_per_step", "eval_every", "eval_episodes",
+        "buffer_size", "batch_size", "history_len", "actor_hidden", "actor_layers", "code_dim", "n_codes",
+        "encoder_hidden", "n_boundaries", "sample_steps",
+    )  # fmt: skip
+    if isinstance(config.seed, bool) or not isinstance(config.seed, int) or config.seed < 0:
+        raise ConfigError(f"seed={config.seed!r}: must be an integer >= 0")
+    if isinstance(config.warmup_steps, bool) or not isinstance(config.warmup_steps, int) or config.warmup_steps < 0:
+        raise ConfigError(f"warmup_steps={config.warmup_steps!r}: must be an integer >= 0")
+    if config.eval_every % config.n_envs:
+        raise ConfigError(
+            f"eval_every={config.eval_every}: must be a multiple of n_envs={config.n_envs} "
+            "(one chunk = eval_every / n_envs iterations)"
+        )
+    if config.n_boundaries < 2:
+        raise ConfigError(f"n_boundaries={config.n_boundaries}: must be >= 2")
+    if config.sample_steps > config.n_boundaries:
+        raise ConfigError(f"sample_steps={config.sample_steps}: must be <= n_boundaries={config.n_boundaries}")
+    if not 0.0 < config.eps < config.T:
+        raise ConfigError(f"eps={config.eps}, T={config.T}: need 0 < eps < T")
+    for name in ("sigma_data", "rho", "grad_clip"):
+        if not getattr(config, name) > 0:
+            raise ConfigError(f"{name}={getattr(config, name)!r}: must be > 0")
+    if config.dead_code_threshold < 0:
+        raise ConfigError(f"dead_code_threshold={config.dead_code_threshold!r}: must be >= 0")
+    if config.ref_weighting not in ("uniform", "karras"):
+        raise ConfigError(f"ref_weighting={config.ref_weighting!r}: allowed: uniform, karras")
+    for name in ("critic_hidden", "decoder_hidden"):
+        value = getattr(config, name)
+        if not value or not all(isinstance(v, int) and v >= 1 for v in value):
+            raise ConfigError(f"{name}={value!r}: must be a non-empty list of integers >= 1")
+    for name in SWEEPABLE:
+        _check_hparam(name, getattr(config, name))
+    try:
+        env = envs.make(config.env, config.reward, **config.env_kwargs)
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"env_options={dict(config.env_options)!r}: {err}") from None
+    per_env = config.buffer_size // config.n_envs
+    if per_env < 2 * env.episode_length:
+        raise ConfigError(
+            f"buffer_size={config.buffer_size}: must hold at least 2 episodes ({2 * env.episode_length} steps) "
+            f"per env, i.e. >= {2 * env.episode_length * config.n_envs} with n_envs={config.n_envs}"
+        )
+    if config.warmup_steps < config.batch_size and config.warmup_steps < config.total_steps:
+        raise ConfigError(
+            f"warmup_steps={config.warmup_steps}: must be >= batch_size={config.batch_size} so the first "
+            "update samples a filled buffer"
+        )
+    return config
+
+
+def paper_config(env: str, reward: str = "dense", **changes: Any) -> Config:
+    """The paper's settings for `env` (MPE: 2M steps, eval every 1000 steps x 20 episodes;
+    MuJoCo: 5M steps, eval every 10000 steps x 40 episodes), with `changes` applied."""
+    if env in MPE_ENVS:
+        base = Config(env=env, reward=reward, total_steps=2_000_000, eval_every=1_000, eval_episodes=20)
+    else:
+        base = Config(env=env, reward=reward, total_steps=5_000_000, eval_every=10_000, eval_episodes=40)
+    return dataclasses.replace(base, **changes)

@@ -1,0 +1,89 @@
+"""Replay buffer: returns-to-go across auto-resets, next states at truncation, histories, sampling range."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cpig_jax.buffer import discounted_returns, make_replay_buffer
+from tests.toy_env import ToyEnv
+
+GAMMA = 0.5
+
+
+def run(env, buffer, steps, terminate_at=(), key=0):
+    """Step one env (n_envs=1) with zero actions, terminating at the given global step indices."""
+    key = jax.random.key(key)
+    state, ts = env.reset(key)
+    buf = buffer.init()
+    history = []
+    for i in range(steps):
+        actions = jnp.zeros((env.n_agents, env.act_dim)).at[0, 0].set(1.0 if i in terminate_at else 0.0)
+        key, k = jax.random.split(key)
+        t_ep = state.step
+        new_state, new_ts = env.step(state, actions, k)
+        batched = jax.tree.map(lambda x: x[None], new_ts)
+        buf = buffer.add(buf, ts.global_state[None], ts.obs[None], t_ep[None], actions[None], batched, GAMMA)
+        history.append((ts, new_ts))
+        state, ts = new_state, new_ts
+    return buf, history
+
+
+def test_discounted_returns_hand_values():
+    r = jnp.array([1.0, 2.0, 3.0, 4.0])
+    np.testing.assert_allclose(discounted_returns(r, 0.5), [3.25, 4.5, 5.0, 4.0])
+
+
+def test_returns_to_go_across_auto_reset():
+    env = ToyEnv()
+    buffer = make_replay_buffer(env, buffer_size=32, n_envs=1, history_len=2)
+    # Episode 1: 4 steps, truncated. Episode 2: terminates at its 2nd step (global step 5). Episode 3 open.
+    buf, _ = run(env, buffer, steps=8, terminate_at=(5,))
+    rtg = np.asarray(buf.returns_to_go[:8, 0])
+    np.testing.assert_allclose(rtg[:4], [3.25, 4.5, 5.0, 4.0])  # rewards 1,2,3,4
+    np.testing.assert_allclose(rtg[4:6], [1 + 0.5 * 2, 2.0])  # rewards 1,2 then terminal
+    assert np.all(np.isneginf(rtg[6:8]))  # episode still running: never in the reference set
+    np.testing.assert_array_equal(np.asarray(buf.truncated[:8, 0]), [0, 0, 0, 1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(np.asarray(buf.terminal[:8, 0]), [0, 0, 0, 0, 0, 1, 0, 0])
+
+
+T_IN_EPISODE = [0, 1, 2, 3, 0, 1, 0, 1]  # episodes: steps 0-3 (truncated), 4-5 (terminal), 6-7 (open)
+
+
+def test_sample_next_state_and_histories():
+    env = ToyEnv()
+    buffer = make_replay_buffer(env, buffer_size=32, n_envs=1, history_len=2)
+    buf, history = run(env, buffer, steps=8, terminate_at=(5,))
+    batch = buffer.sample(buf, jax.random.key(1), 512)
+    states, next_states = np.asarray(batch.global_state), np.asarray(batch.next_global_state)
+    for t, (ts, new_ts) in enumerate(history[:-1]):
+        rows = np.where(np.all(states == np.asarray(ts.global_state), axis=-1))[0]
+        assert rows.size > 0, f"slot {t} never sampled"
+        np.testing.assert_array_equal(np.asarray(batch.obs)[rows], np.broadcast_to(ts.obs, (rows.size, 2, 4)))
+        # The next state is the reached (pre-reset) state: slot t+1 normally, the side table at truncation.
+        # After a terminal step it is not needed (no bootstrap), so it is not checked there.
+        if not bool(new_ts.terminal):
+            np.testing.assert_array_equal(next_states[rows], np.broadcast_to(new_ts.final_global_state, (rows.size, 3)))
+            next_obs = np.asarray(batch.next_obs)[rows]
+            np.testing.assert_array_equal(next_obs, np.broadcast_to(new_ts.final_obs, (rows.size, 2, 4)))
+        prev = np.asarray(batch.obs_history)[rows, :, 0]
+        if T_IN_EPISODE[t] > 0:
+            np.testing.assert_array_equal(prev, np.broadcast_to(history[t - 1][0].obs, prev.shape))
+        else:  # first step of an episode: the history is zero before it
+            assert np.all(prev == 0.0)
+        np.testing.assert_array_equal(np.asarray(batch.next_obs_history)[rows, :, 0], np.broadcast_to(ts.obs, prev.shape))
+    newest = np.asarray(history[-1][0].global_state)
+    assert not np.any(np.all(states == newest, axis=-1)), "the newest slot has no next state yet"
+
+
+def test_rtg_window_wraps_circular_buffer():
+    env = ToyEnv()
+    buffer = make_replay_buffer(env, buffer_size=10, n_envs=1, history_len=1)
+    buf, _ = run(env, buffer, steps=12)  # 3 truncated episodes; slots wrap after 10 writes
+    # Slots hold steps 10, 11 (episode 3: t 2, 3) at 0, 1 and steps 2..9 at 2..9.
+    np.testing.assert_allclose(np.asarray(buf.returns_to_go[:, 0]), [5.0, 4.0, 5.0, 4.0, 3.25, 4.5, 5.0, 4.0, 3.25, 4.5])
+
+
+def test_buffer_rejects_too_small_capacity():
+    with pytest.raises(ValueError, match="2 episodes"):
+        make_replay_buffer(ToyEnv(), buffer_size=7, n_envs=1, history_len=1)
