@@ -1,0 +1,198 @@
+"""Hand-worked checks of the consistency policy (paper eq. 4) and the self-reference loss (eq. 12)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cpig_jax.consistency import (
+    ConsistencyNet,
+    ConsistencySchedule,
+    consistency_fn,
+    init_consistency_params,
+    karras_boundaries,
+    reference_loss,
+    sample_actions,
+    sampling_taus,
+    scalings,
+)
+from cpig_jax.nn import MLP, mish
+
+OBS_DIM, ACT_DIM, CODE_DIM, BATCH = 5, 3, 4, 8
+SCHEDULE = ConsistencySchedule()
+NET = ConsistencyNet(act_dim=ACT_DIM, hidden=32)
+
+# Jitted once per static setting: eager op-by-op dispatch is what makes small tests slow on CPU.
+ref_loss = jax.jit(reference_loss, static_argnames=("net", "schedule", "weighting"))
+cons_fn = jax.jit(consistency_fn, static_argnames=("net", "schedule"))
+init_params = jax.jit(init_consistency_params, static_argnames=("net", "obs_dim", "code_dim"))
+
+
+def _params(seed=0, code_dim=CODE_DIM, net=NET):
+    return init_params(net, jax.random.key(seed), OBS_DIM, code_dim)
+
+
+def _inputs(seed=1, code_dim=CODE_DIM, batch=(BATCH,)):
+    obs_key, psi_key, act_key = jax.random.split(jax.random.key(seed), 3)
+    obs = jax.random.normal(obs_key, batch + (OBS_DIM,))
+    psi = jax.random.normal(psi_key, batch + (code_dim,))
+    actions = jax.random.uniform(act_key, batch + (ACT_DIM,), minval=-1.0, maxval=1.0)
+    return obs, psi, actions, jnp.ones(batch)
+
+
+def test_mish_and_mlp():
+    assert float(mish(jnp.array(0.0))) == 0.0
+    # mish(1) = tanh(ln(1 + e)), worked out by hand.
+    np.testing.assert_allclose(float(mish(jnp.array(1.0))), 0.8650983882673103, rtol=1e-6)
+    mlp = MLP(hidden=(7, 6), out_dim=2)
+    params = mlp.init(jax.random.key(0), jnp.zeros((1, 3)))["params"]
+    assert [params[f"Dense_{i}"]["kernel"].shape for i in range(3)] == [(3, 7), (7, 6), (6, 2)]
+    with pytest.raises(ValueError, match="activation='swish'"):
+        MLP(hidden=(4,), out_dim=1, activation="swish")
+
+
+def test_karras_boundaries_endpoints_middle_and_monotone():
+    k = np.asarray(karras_boundaries(SCHEDULE))
+    assert k.shape == (40,)
+    np.testing.assert_allclose(k[0], 0.002, rtol=1e-6)
+    np.testing.assert_allclose(k[-1], 80.0, rtol=1e-6)
+    assert np.all(np.diff(k) > 0)
+    # M = 3: middle = ((eps^(1/7) + T^(1/7)) / 2)^7 = 2.515218976...
+    k3 = np.asarray(karras_boundaries(ConsistencySchedule(n_boundaries=3)))
+    np.testing.assert_allclose(k3, [0.002, 2.515218976147159, 80.0], rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"eps": 0.0}, "eps=0.0"),
+        ({"eps": 100.0}, "eps=100.0"),
+        ({"rho": -1.0}, "rho=-1.0"),
+        ({"n_boundaries": 1}, "n_boundaries=1"),
+        ({"sigma_data": 0.0}, "sigma_data=0.0"),
+    ],
+)
+def test_invalid_schedule_raises(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        ConsistencySchedule(**kwargs)
+
+
+def test_scalings_boundary_and_hand_values():
+    c_skip, c_out, c_in = scalings(jnp.float32(0.002), 0.5, 0.002)
+    assert float(c_skip) == 1.0 and float(c_out) == 0.0
+    c_skip, c_out, c_in = scalings(jnp.float32(1.0), 0.5, 0.002)
+    # tau = 1: c_in = 1/sqrt(1.25), c_out = 0.998 * 0.5 / sqrt(1.25), c_skip = 0.25 / (0.998^2 + 0.25).
+    np.testing.assert_allclose(
+        [float(c_skip), float(c_out), float(c_in)],
+        [0.2006414104609616, 0.446319168308958, 0.8944271909999159],
+        rtol=1e-6,
+    )
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_boundary_condition_returns_clipped_input(seed):
+    obs, psi, _, mask = _inputs()
+    u = 3.0 * jax.random.normal(jax.random.key(7), (BATCH, ACT_DIM))
+    out = cons_fn(NET, _params(seed), obs, u, psi, mask, SCHEDULE.eps, SCHEDULE)
+    np.testing.assert_array_equal(np.asarray(out), np.clip(np.asarray(u), -1.0, 1.0))
+
+
+def test_one_step_sampling_shape_range_determinism():
+    params = _params()
+    obs, psi, _, mask = _inputs()
+    sample = jax.jit(lambda p, k: sample_actions(NET, p, obs, psi, mask, k, SCHEDULE))
+    a1, a2 = sample(params, jax.random.key(3)), sample(params, jax.random.key(3))
+    a3 = sample(params, jax.random.key(4))
+    assert a1.shape == (BATCH, ACT_DIM)
+    assert float(jnp.max(jnp.abs(a1))) <= 1.0
+    np.testing.assert_array_equal(np.asarray(a1), np.asarray(a2))
+    assert not np.array_equal(np.asarray(a1), np.asarray(a3))
+
+
+def test_multi_step_sampling_taus_and_shape():
+    k = np.asarray(karras_boundaries(SCHEDULE))
+    assert sampling_taus(SCHEDULE, 1) == pytest.approx((80.0,))
+    # 2 steps over boundary indices 39 .. 0: T, then index 39 - 39 // 2 = 20.
+    assert sampling_taus(SCHEDULE, 2) == pytest.approx((80.0, float(k[20])), rel=1e-6)
+    assert len(set(sampling_taus(SCHEDULE, 39))) == 39
+    for bad in (0, 40):
+        with pytest.raises(ValueError, match=f"n_steps={bad}"):
+            sampling_taus(SCHEDULE, bad)
+    obs, psi, _, mask = _inputs(batch=(2, 3))
+    actions = sample_actions(NET, _params(), obs, psi, mask, jax.random.key(0), SCHEDULE, n_steps=3)
+    assert actions.shape == (2, 3, ACT_DIM)
+    assert float(jnp.max(jnp.abs(actions))) <= 1.0
+
+
+def test_reference_loss_gradients_flow_to_online_only():
+    params, ema_params = _params(0), _params(1)
+    obs, psi, actions, mask = _inputs()
+    key = jax.random.key(5)
+
+    def mean_loss(p, ema):
+        return jnp.mean(ref_loss(NET, p, ema, obs, actions, psi, mask, key, SCHEDULE))
+
+    per_sample = ref_loss(NET, params, ema_params, obs, actions, psi, mask, key, SCHEDULE)
+    assert per_sample.shape == (BATCH,)
+    assert bool(jnp.all(per_sample >= 0))
+    grad_online, grad_ema = jax.grad(mean_loss, argnums=(0, 1))(params, ema_params)
+    online_norm = sum(float(jnp.sum(g**2)) for g in jax.tree.leaves(grad_online))
+    ema_norm = sum(float(jnp.sum(g**2)) for g in jax.tree.leaves(grad_ema))
+    assert online_norm > 0.0
+    assert ema_norm == 0.0
+
+
+def test_karras_weighting_is_uniform_times_hand_lambda():
+    # With M = 2 every sample has n = 1, k_n = eps: lambda = 1/0.002^2 + 1/0.5^2 = 250004.
+    schedule = ConsistencySchedule(n_boundaries=2)
+    params, ema_params = _params(0), _params(1)
+    obs, psi, actions, mask = _inputs()
+    key = jax.random.key(9)
+    uniform = ref_loss(NET, params, ema_params, obs, actions, psi, mask, key, schedule, "uniform")
+    karras = ref_loss(NET, params, ema_params, obs, actions, psi, mask, key, schedule, "karras")
+    assert float(jnp.min(uniform)) > 0.0
+    np.testing.assert_allclose(np.asarray(karras), 250004.0 * np.asarray(uniform), rtol=1e-5)
+    # Default M = 40: each sample's ratio must be 1/k^2 + 4 for one of k_1 .. k_39.
+    k = np.asarray(karras_boundaries(SCHEDULE), np.float64)[:-1]
+    uniform = ref_loss(NET, params, ema_params, obs, actions, psi, mask, key, SCHEDULE, "uniform")
+    karras = ref_loss(NET, params, ema_params, obs, actions, psi, mask, key, SCHEDULE, "karras")
+    ratios = np.asarray(karras, np.float64) / np.asarray(uniform, np.float64)
+    lambdas = 1.0 / k**2 + 4.0
+    assert np.all(np.min(np.abs(ratios[:, None] / lambdas[None, :] - 1.0), axis=1) < 1e-4)
+    with pytest.raises(ValueError, match="weighting='snr'"):
+        ref_loss(NET, params, ema_params, obs, actions, psi, mask, key, SCHEDULE, "snr")
+
+
+def test_empty_psi_and_guide_mask():
+    params = _params(code_dim=0)
+    obs, psi, actions, mask = _inputs(code_dim=0)
+    assert psi.shape == (BATCH, 0)
+    assert sample_actions(NET, params, obs, psi, mask, jax.random.key(0), SCHEDULE).shape == (BATCH, ACT_DIM)
+    loss = ref_loss(NET, params, params, obs, actions, psi, mask, jax.random.key(1), SCHEDULE)
+    assert loss.shape == (BATCH,)
+    # Mask 0 hides psi entirely; mask 1 lets it change the action.
+    params = _params()
+    obs, psi, _, _ = _inputs()
+    u = jnp.zeros((BATCH, ACT_DIM))
+    out = lambda p, m: cons_fn(NET, params, obs, u, p, m, 1.0, SCHEDULE)
+    zeros, ones = jnp.zeros(BATCH), jnp.ones(BATCH)
+    np.testing.assert_array_equal(np.asarray(out(psi, zeros)), np.asarray(out(2.0 * psi, zeros)))
+    assert not np.allclose(np.asarray(out(psi, ones)), np.asarray(out(2.0 * psi, ones)))
+
+
+def test_default_net_input_layout_and_agent_vmap():
+    net = ConsistencyNet(act_dim=ACT_DIM)
+    keys = jax.random.split(jax.random.key(0), 2)
+    stacked = jax.jit(jax.vmap(lambda k: init_consistency_params(net, k, OBS_DIM, CODE_DIM)))(keys)
+    # obs + u + psi + mask flag + 16-dim time embedding -> 3 hidden layers of 256 -> act_dim.
+    kernels = [stacked["MLP_0"][f"Dense_{i}"]["kernel"].shape for i in range(4)]
+    assert kernels == [
+        (2, OBS_DIM + ACT_DIM + CODE_DIM + 1 + 16, 256),
+        (2, 256, 256),
+        (2, 256, 256),
+        (2, 256, 3),
+    ]
+    obs, psi, _, mask = _inputs()
+    sample = jax.vmap(lambda p, k: sample_actions(net, p, obs, psi, mask, k, SCHEDULE))
+    actions = jax.jit(sample)(stacked, keys)
+    assert actions.shape == (2, BATCH, ACT_DIM)
