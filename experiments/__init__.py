@@ -1,0 +1,1 @@
+"""Benchmarks and experiment scripts (importable, so that benchmark modules can share rows)."""
