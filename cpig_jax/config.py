@@ -179,8 +179,8 @@ def validate(config: Config) -> Config:
         )
     if config.n_boundaries < 2:
         raise ConfigError(f"n_boundaries={config.n_boundaries}: must be >= 2")
-    if config.sample_steps > config.n_boundaries:
-        raise ConfigError(f"sample_steps={config.sample_steps}: must be <= n_boundaries={config.n_boundaries}")
+    if config.sample_steps > config.n_boundaries - 1:
+        raise ConfigError(f"sample_steps={config.sample_steps}: must be <= n_boundaries - 1 = {config.n_boundaries - 1}")
     if not 0.0 < config.eps < config.T:
         raise ConfigError(f"eps={config.eps}, T={config.T}: need 0 < eps < T")
     for name in ("sigma_data", "rho", "grad_clip"):

@@ -1,0 +1,23 @@
+"""Algorithms behind the `Algorithm` interface; `make_algorithm(config, env)` picks by `config.algo`."""
+
+from __future__ import annotations
+
+from cpig_jax.algos.base import Algorithm
+from cpig_jax.config import Config
+from envs.core import MultiAgentEnv
+
+
+def make_algorithm(config: Config, env: MultiAgentEnv) -> Algorithm:
+    from cpig_jax.algos.cpig import make_cpig
+
+    builders = {
+        "cpig": lambda: make_cpig(config, env),
+        "cpig_wo_ig": lambda: make_cpig(config, env, use_intention=False, name="cpig_wo_ig"),
+        "cpig_wo_sr": lambda: make_cpig(config, env, use_reference=False, name="cpig_wo_sr"),
+    }
+    if config.algo not in builders:
+        raise ValueError(f"algo={config.algo!r} is not implemented yet; available: {', '.join(builders)}")
+    return builders[config.algo]()
+
+
+__all__ = ["Algorithm", "make_algorithm"]

@@ -1,0 +1,203 @@
+"""CPIG's learner: per-agent policies with intention guidance, twin critics, intention learner.
+
+One `update` is Algorithm 1's learning step: update the intention learner (eqs. 8-11), then every
+agent's policy with the policy and self-reference losses (eqs. 6, 12), then the critics (eq. 7), then
+the target and EMA networks. The variants differ only in static switches:
+`use_intention` (w/o-IG), `use_reference` (w/o-SR) and the policy class (w/o-CP, DM, DPM).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cpig_jax import intention, losses
+from cpig_jax.algos.base import Algorithm, adam
+from cpig_jax.buffer import Batch
+from cpig_jax.config import Config, HParams
+from cpig_jax.critics import make_twin_critic
+from cpig_jax.policies import PolicyModel, make_policy, tree_ema
+from envs.core import MultiAgentEnv
+
+METRICS = (
+    "critic_loss", "actor_loss", "policy_loss", "reference_loss", "reference_fraction", "q_mean",
+    "vq_loss", "recon_loss", "perplexity", "code_usage",
+)  # fmt: skip
+
+
+@struct.dataclass
+class CPIGLearner:
+    actor: dict  # per-agent policy params, stacked on a leading agent axis
+    actor_ema: dict  # f_theta_ema: reference-loss targets and TD-target actions
+    critic: dict  # twin critics, stacked on a leading axis of 2
+    critic_target: dict
+    encoder: dict  # per-agent history encoders, stacked on the agent axis ({} without intentions)
+    decoder: dict  # global-state decoder ({} without intentions)
+    codebook: intention.Codebook  # EMA statistics: state, not trainable parameters
+    actor_opt: tuple
+    critic_opt: tuple
+    intention_opt: tuple
+
+
+def make_cpig(
+    config: Config,
+    env: MultiAgentEnv,
+    *,
+    use_intention: bool = True,
+    use_reference: bool = True,
+    policy: PolicyModel | None = None,
+    name: str = "cpig",
+) -> Algorithm:
+    n_agents, obs_dim, act_dim, h = env.n_agents, env.obs_dim, env.act_dim, config.history_len
+    action_mask = jnp.asarray(env.action_mask)
+    psi_dim = config.code_dim if use_intention else 0
+    policy = policy or make_policy(config, act_dim)
+    critic = make_twin_critic(config.critic_hidden)
+    encoder = intention.HistoryEncoder(code_dim=config.code_dim, hidden=config.encoder_hidden)
+    decoder = intention.StateDecoder(state_dim=env.state_dim, hidden=tuple(config.decoder_hidden))
+    over_agents = lambda f, *axes: jax.vmap(f, in_axes=axes or 0)
+
+    def init(key: jax.Array, hp: HParams) -> CPIGLearner:
+        actor_key, critic_key, enc_key, dec_key, code_key = jax.random.split(key, 5)
+        obs, psi, mask = jnp.zeros((1, obs_dim)), jnp.zeros((1, psi_dim)), jnp.ones((1,))
+        actor = jax.vmap(lambda k: policy.init(k, obs, psi, mask))(jax.random.split(actor_key, n_agents))
+        critic_params = critic.init(critic_key, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n_agents, act_dim)))
+        if use_intention:
+            hist = jnp.zeros((1, h, obs_dim))
+            enc = jax.vmap(lambda k: encoder.init(k, hist))(jax.random.split(enc_key, n_agents))
+            dec = decoder.init(dec_key, jnp.zeros((1, n_agents * config.code_dim)))
+        else:
+            enc, dec = {}, {}
+        return CPIGLearner(
+            actor=actor,
+            actor_ema=actor,
+            critic=critic_params,
+            critic_target=critic_params,
+            encoder=enc,
+            decoder=dec,
+            codebook=intention.init_codebook(code_key, config.n_codes, config.code_dim),
+            actor_opt=jax.vmap(adam(hp.actor_lr, config.grad_clip).init)(actor),
+            critic_opt=adam(hp.critic_lr, config.grad_clip).init(critic_params),
+            intention_opt=adam(hp.intention_lr, config.grad_clip).init((enc, dec)),
+        )
+
+    def infer_psi(learner: CPIGLearner, obs_history: jax.Array) -> jax.Array:
+        """Execution mode: each agent's code from its own history. [n_agents, ..., h, obs_dim] -> [n_agents, ..., m]."""
+        if not use_intention:
+            return jnp.zeros(obs_history.shape[:-2] + (0,))
+        z_e = over_agents(encoder.apply)(learner.encoder, obs_history)
+        return intention.nearest_code(z_e, learner.codebook)[1]
+
+    def act(learner: CPIGLearner, obs_history: jax.Array, key: jax.Array, hp: HParams, explore: bool) -> jax.Array:
+        mask_key, sample_key, noise_key = jax.random.split(key, 3)
+        psi = infer_psi(learner, obs_history)
+        obs = obs_history[:, -1]
+        if explore:
+            mask = jax.random.bernoulli(mask_key, hp.mask_keep_prob, (n_agents,)).astype(jnp.float32)
+        else:
+            mask = jnp.ones((n_agents,))
+        keys = jax.random.split(sample_key, n_agents)
+        actions = over_agents(policy.sample)(learner.actor, obs, psi, mask, keys)
+        if explore:
+            actions = actions + hp.exploration_noise * jax.random.normal(noise_key, actions.shape)
+        return jnp.clip(actions, -1.0, 1.0) * action_mask
+
+    def update_intention(learner: CPIGLearner, batch: Batch, hp: HParams, key: jax.Array):
+        """Eqs. 8-11: codes from histories, state reconstruction through straight-through, EMA codebook."""
+        hist = jnp.swapaxes(batch.obs_history, 0, 1)  # [n_agents, B, h, obs_dim]
+
+        def loss_fn(params):
+            enc, dec = params
+            z_e = over_agents(encoder.apply)(enc, hist)  # [n_agents, B, m]
+            indices, quantized = intention.nearest_code(z_e, learner.codebook)
+            psi_all = jnp.swapaxes(intention.straight_through(z_e, quantized), 0, 1).reshape(z_e.shape[1], -1)
+            recon = intention.reconstruction_loss(decoder.apply(dec, psi_all), batch.global_state)
+            commit = intention.commitment_loss(z_e, quantized, hp.beta)
+            return recon + commit, (recon, commit, z_e, indices)
+
+        grads, (recon, commit, z_e, indices) = jax.grad(loss_fn, has_aux=True)((learner.encoder, learner.decoder))
+        updates, opt = adam(hp.intention_lr, config.grad_clip).update(
+            grads, learner.intention_opt, (learner.encoder, learner.decoder)
+        )
+        enc, dec = jax.tree.map(jnp.add, (learner.encoder, learner.decoder), updates)
+        codebook = intention.ema_update(learner.codebook, jax.lax.stop_gradient(z_e), indices, hp.vq_decay)
+        if config.dead_code_threshold > 0:
+            codebook = intention.restart_dead_codes(codebook, z_e, key, config.dead_code_threshold)
+        stats = intention.codebook_stats(indices, config.n_codes)
+        learner = learner.replace(encoder=enc, decoder=dec, codebook=codebook, intention_opt=opt)
+        return learner, {"vq_loss": commit, "recon_loss": recon, "perplexity": stats["perplexity"],
+                         "code_usage": stats["usage"]}  # fmt: skip
+
+    def joint_with(batch_actions: jax.Array, new_actions: jax.Array) -> jax.Array:
+        """For each agent a: the buffer's joint action with agent a's entry replaced. -> [n_agents, B, n_agents, A]."""
+        own = jnp.eye(n_agents, dtype=bool)[:, None, :, None]
+        return jnp.where(own, jnp.swapaxes(new_actions, 0, 1)[None], batch_actions[None])
+
+    def update_actors(learner: CPIGLearner, batch: Batch, psi, masks, key: jax.Array, hp: HParams):
+        """Eq. 6 + eq. 12 for every agent at once (each agent's loss touches only its own parameters)."""
+        sample_key, ref_key = jax.random.split(key)
+        obs = jnp.swapaxes(batch.obs, 0, 1)  # [n_agents, B, obs_dim]
+        own_actions = jnp.swapaxes(batch.actions, 0, 1)  # [n_agents, B, A]
+        sample_keys, ref_keys = jax.random.split(sample_key, n_agents), jax.random.split(ref_key, n_agents)
+
+        def loss_fn(actor):
+            new = over_agents(policy.sample)(actor, obs, psi, masks, sample_keys) * action_mask[:, None]
+            q_new = critic.apply(learner.critic, batch.global_state[None], joint_with(batch.actions, new))[0]
+            pi_loss = jax.vmap(losses.policy_loss, in_axes=(0, None))(q_new, config.q_normalize)  # [n_agents]
+            if use_reference:
+                ref_mask = losses.reference_mask(batch.returns_to_go[None], q_new)  # [n_agents, B]
+                per_sample = over_agents(policy.reference_loss)(
+                    actor, learner.actor_ema, obs, own_actions, psi, masks, ref_keys
+                )
+                ref_loss = jax.vmap(losses.masked_mean)(per_sample, ref_mask)
+            else:
+                ref_mask, ref_loss = jnp.zeros_like(q_new), jnp.zeros((n_agents,))
+            total = jnp.sum(losses.actor_loss(pi_loss, ref_loss, hp.eta, hp.alpha))
+            return total, (jnp.mean(pi_loss), jnp.mean(ref_loss), jnp.mean(ref_mask), jnp.mean(q_new))
+
+        grads, (pi_loss, ref_loss, ref_frac, q_mean) = jax.grad(loss_fn, has_aux=True)(learner.actor)
+        tx = adam(hp.actor_lr, config.grad_clip)
+        updates, opt = jax.vmap(tx.update)(grads, learner.actor_opt, learner.actor)
+        actor = jax.tree.map(jnp.add, learner.actor, updates)
+        learner = learner.replace(
+            actor=actor, actor_opt=opt, actor_ema=tree_ema(learner.actor_ema, actor, hp.policy_ema_decay)
+        )
+        metrics = {"actor_loss": hp.eta * pi_loss + hp.alpha * ref_loss, "policy_loss": pi_loss,
+                   "reference_loss": ref_loss, "reference_fraction": ref_frac, "q_mean": q_mean}  # fmt: skip
+        return learner, metrics
+
+    def update_critics(learner: CPIGLearner, batch: Batch, psi_next, masks, key: jax.Array, hp: HParams):
+        """Eq. 7 with clipped double-Q; next actions from the EMA policies at the next observations."""
+        next_obs = jnp.swapaxes(batch.next_obs, 0, 1)
+        keys = jax.random.split(key, n_agents)
+        next_actions = over_agents(policy.sample)(learner.actor_ema, next_obs, psi_next, masks, keys)
+        next_actions = jnp.swapaxes(next_actions * action_mask[:, None], 0, 1)  # [B, n_agents, A]
+        next_q = critic.apply(learner.critic_target, batch.next_global_state, next_actions)
+        target = losses.td_target(batch.reward, batch.terminal, next_q, hp.gamma)
+
+        def loss_fn(params):
+            return losses.critic_loss(critic.apply(params, batch.global_state, batch.actions), target)
+
+        loss, grads = jax.value_and_grad(loss_fn)(learner.critic)
+        updates, opt = adam(hp.critic_lr, config.grad_clip).update(grads, learner.critic_opt, learner.critic)
+        params = jax.tree.map(jnp.add, learner.critic, updates)
+        target_params = tree_ema(learner.critic_target, params, 1.0 - hp.tau)
+        return learner.replace(critic=params, critic_opt=opt, critic_target=target_params), {"critic_loss": loss}
+
+    def update(learner: CPIGLearner, batch: Batch, key: jax.Array, hp: HParams):
+        code_key, mask_key, actor_key, critic_key = jax.random.split(key, 4)
+        metrics = {}
+        if use_intention:
+            learner, metrics = update_intention(learner, batch, hp, code_key)
+        else:
+            metrics = {k: jnp.zeros(()) for k in ("vq_loss", "recon_loss", "perplexity", "code_usage")}
+        both = jnp.stack([batch.obs_history, batch.next_obs_history])  # [2, B, n_agents, h, obs_dim]
+        psi, psi_next = infer_psi(learner, jnp.moveaxis(both, 2, 0)).swapaxes(0, 1)  # each [n_agents, B, m]
+        batch_size = batch.reward.shape[0]
+        masks = jax.random.bernoulli(mask_key, hp.mask_keep_prob, (2, n_agents, batch_size)).astype(jnp.float32)
+        learner, actor_metrics = update_actors(learner, batch, psi, masks[0], actor_key, hp)
+        learner, critic_metrics = update_critics(learner, batch, psi_next, masks[1], critic_key, hp)
+        return learner, {**metrics, **actor_metrics, **critic_metrics}
+
+    return Algorithm(name=name, init=init, act=act, update=update, metric_names=METRICS)

@@ -1,0 +1,36 @@
+"""Centralised twin critics Q_beta1, Q_beta2 over (global state, joint action) [paper eq. 7; TD3]."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from cpig_jax.nn import MLP
+
+
+class TwinCritic(NamedTuple):
+    """Two critics with separate parameters, stacked on a leading axis of size 2."""
+
+    net: MLP
+
+    def init(self, key: jax.Array, state: jax.Array, joint_action: jax.Array):
+        x = critic_input(state, joint_action)
+        return jax.vmap(lambda k: self.net.init(k, x))(jax.random.split(key, 2))
+
+    def apply(self, params, state: jax.Array, joint_action: jax.Array) -> jax.Array:
+        """Q values [2, ...] for state [..., S] and joint_action [..., n_agents, act_dim]."""
+        x = critic_input(state, joint_action)
+        return jax.vmap(lambda p: self.net.apply(p, x)[..., 0])(params)
+
+
+def critic_input(state: jax.Array, joint_action: jax.Array) -> jax.Array:
+    flat = joint_action.reshape(joint_action.shape[:-2] + (-1,))
+    lead = jnp.broadcast_shapes(state.shape[:-1], flat.shape[:-1])
+    state = jnp.broadcast_to(state, lead + state.shape[-1:])
+    return jnp.concatenate([state, jnp.broadcast_to(flat, lead + flat.shape[-1:])], axis=-1)
+
+
+def make_twin_critic(hidden: tuple[int, ...]) -> TwinCritic:
+    return TwinCritic(MLP(hidden=tuple(hidden), out_dim=1, activation="mish"))

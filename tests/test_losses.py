@@ -1,0 +1,44 @@
+"""CPIG losses with hand-worked values: TD target (eq. 7), policy loss (eq. 6), reference mask (SPEC 1.5)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cpig_jax import losses
+
+
+def test_td_target_clipped_double_q_and_termination():
+    reward = jnp.array([1.0, 1.0, 0.5])
+    terminal = jnp.array([False, True, False])  # a truncated step is simply not terminal
+    next_q = jnp.array([[10.0, 10.0, -2.0], [8.0, 12.0, -1.0]])  # twin target critics
+    y = losses.td_target(reward, terminal, next_q, 0.9)
+    np.testing.assert_allclose(y, [1.0 + 0.9 * 8.0, 1.0, 0.5 + 0.9 * -2.0], rtol=1e-6)
+
+
+def test_critic_loss_sums_twins_and_stops_target_gradient():
+    q = jnp.array([[1.0, 2.0], [0.0, 4.0]])
+    target = jnp.array([0.0, 2.0])
+    assert float(losses.critic_loss(q, target)) == (1.0 + 0.0) / 2 + (0.0 + 4.0) / 2
+    grad_target = jax.grad(lambda t: losses.critic_loss(q, t))(target)
+    np.testing.assert_array_equal(grad_target, 0.0)
+
+
+def test_policy_loss_normalised_by_mean_abs_q():
+    q = jnp.array([2.0, -4.0])
+    assert float(losses.policy_loss(q, normalize=False)) == 1.0
+    np.testing.assert_allclose(losses.policy_loss(q, normalize=True), 1.0 / 3.0)
+    # The normaliser is held fixed: d/dq of -mean(q)/3 is -1/(2*3) per entry.
+    np.testing.assert_allclose(jax.grad(lambda x: losses.policy_loss(x, True))(q), [-1 / 6, -1 / 6])
+
+
+def test_reference_mask_and_masked_mean():
+    rtg = jnp.array([5.0, 1.0, -jnp.inf, 3.0])
+    q = jnp.array([4.0, 2.0, -100.0, 3.0])
+    mask = losses.reference_mask(rtg, q)
+    np.testing.assert_array_equal(mask, [1.0, 0.0, 0.0, 1.0])  # unfinished episodes (R = -inf) never enter
+    np.testing.assert_allclose(losses.masked_mean(jnp.array([2.0, 7.0, 7.0, 4.0]), mask), 3.0)
+    assert float(losses.masked_mean(jnp.ones(3), jnp.zeros(3))) == 0.0
+
+
+def test_actor_loss_weights():
+    assert float(losses.actor_loss(jnp.array(2.0), jnp.array(10.0), 1.0, 0.05)) == 2.5

@@ -1,0 +1,90 @@
+"""Trainer: seeds in a batch equal seeds alone; a sweep is one vmapped call; warm-up and learning chunks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cpig_jax.config import Config, make_hparams
+from cpig_jax.trainer import make_trainer, push_history, seed_keys, stack_hparams
+from tests.toy_env import ToyEnv
+
+TINY = dict(
+    n_envs=2, updates_per_step=2, eval_every=20, eval_episodes=3, buffer_size=200, batch_size=16,
+    warmup_steps=20, total_steps=60, actor_hidden=16, actor_layers=2, critic_hidden=(16, 16), code_dim=4,
+    encoder_hidden=8, decoder_hidden=(8,), history_len=2,
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return make_trainer(Config(**TINY), ToyEnv(episode_length=5))
+
+
+def run_chunks(trainer, seeds, hparams, learn_pattern=(False, True)):
+    state = trainer.init_batch(seed_keys(seeds), stack_hparams(hparams))
+    metrics = []
+    for learn in learn_pattern:
+        state, m = trainer.train_chunk_batch(state, learn)
+        metrics.append(m)
+    return state, metrics
+
+
+def assert_trees_close(a, b, **tol):
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), **tol), a, b)
+
+
+def test_seed_in_batch_equals_seed_alone(trainer):
+    hp = make_hparams(trainer.config)
+    both, m_both = run_chunks(trainer, [0, 1], [hp, hp])
+    alone, m_alone = run_chunks(trainer, [1], [hp])
+    pick = lambda tree: jax.tree.map(lambda x: x[1:2], tree)
+    # Batched and single matmuls may round differently on CPU; they agree to float32 precision.
+    assert_trees_close(pick(both.learner), alone.learner, rtol=1e-5, atol=1e-6)
+    assert_trees_close(pick(m_both[-1]), m_alone[-1], rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(pick(both.buffer.actions) != 0, alone.buffer.actions != 0)
+
+
+def test_different_seeds_differ(trainer):
+    hp = make_hparams(trainer.config)
+    state, _ = run_chunks(trainer, [0, 1], [hp, hp], learn_pattern=(False,))
+    leaves = jax.tree.leaves(state.learner.actor)
+    assert any(not np.allclose(x[0], x[1]) for x in leaves), "each seed must get its own initialisation"
+
+
+def test_sweep_one_seed_two_learning_rates_in_one_call(trainer):
+    # The same batch size (2) as the seed test above, so the compiled chunk is reused; the CLI's
+    # 2 seeds x 2 learning rates grid is tested end to end in test_cli.py.
+    grid = [make_hparams(trainer.config, actor_lr=lr, critic_lr=lr) for lr in (1e-4, 1e-2)]
+    state, metrics = run_chunks(trainer, [0, 0], grid)
+    lrs = state.learner.critic_opt[1].hyperparams["learning_rate"]
+    np.testing.assert_allclose(lrs, [1e-4, 1e-2], rtol=1e-6)
+    assert metrics[-1]["eval_return"].shape == (2,)
+    # Same seed, other learning rate: same warm-up data, different learned critic.
+    np.testing.assert_array_equal(state.buffer.actions[0, :10], state.buffer.actions[1, :10])
+    assert any(not np.allclose(c[0], c[1]) for c in jax.tree.leaves(state.learner.critic))
+
+
+def test_warmup_chunk_does_not_update_and_learning_chunk_does(trainer):
+    hp = make_hparams(trainer.config)
+    state0 = trainer.init_batch(seed_keys([3]), stack_hparams([hp]))
+    before = jax.tree.map(np.asarray, state0.learner.critic)  # copy: the state is donated below
+    state1, m1 = trainer.train_chunk_batch(state0, False)
+    assert_trees_close(state1.learner.critic, before, rtol=0, atol=0)
+    assert int(state1.env_steps[0]) == 20 and int(state1.buffer.size[0]) == 10
+    state2, m2 = trainer.train_chunk_batch(state1, True)
+    changed = [not np.allclose(a, b) for a, b in zip(jax.tree.leaves(state2.learner.critic), jax.tree.leaves(before))]
+    assert all(changed)
+    for key in ("critic_loss", "actor_loss", "reference_fraction", "q_mean", "recon_loss", "perplexity"):
+        assert np.isfinite(m2[key]).all(), key
+    assert float(m1["critic_loss"][0]) == 0.0 and float(m2["critic_loss"][0]) > 0.0
+    assert 0.0 <= float(m2["reference_fraction"][0]) <= 1.0
+
+
+def test_push_history_restarts_on_new_episode():
+    hist = jnp.arange(12.0).reshape(1, 1, 3, 4)  # [n_envs, n_agents, h, obs_dim]
+    obs = jnp.full((1, 1, 4), -1.0)
+    kept = push_history(hist, obs, jnp.array([False]))
+    np.testing.assert_array_equal(kept[0, 0], [[4, 5, 6, 7], [8, 9, 10, 11], [-1, -1, -1, -1]])
+    fresh = push_history(hist, obs, jnp.array([True]))
+    np.testing.assert_array_equal(fresh[0, 0], [[0, 0, 0, 0], [0, 0, 0, 0], [-1, -1, -1, -1]])
