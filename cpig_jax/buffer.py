@@ -12,7 +12,9 @@ Layout (per seed): arrays of shape [capacity_per_env, n_envs, ...], written toge
   state lives in a small side table `final_state`, referenced by `final_ref[t]`. Truncations are at least
   one episode apart, so `capacity / episode_length + 1` side slots per env can never be overwritten while a
   slot that refers to them is alive. Terminal steps need no next state (their bootstrap is zeroed).
-- `returns_to_go[t]` is -inf until the episode of t ends, so it never passes R >= Q before it is known.
+- `returns_to_go[t]` is -inf until the episode of t ends, so it never passes R >= Q before it is known;
+  `episode_last[t]` then points at the episode's last slot, so a sample can carry the state its episode was
+  truncated in (R of a truncated episode misses its tail, while Q bootstraps through time limits).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ class BufferState:
     truncated: jax.Array  # [C, E] bool
     t_in_episode: jax.Array  # [C, E] int32, env step index of t within its episode
     returns_to_go: jax.Array  # [C, E] float32
+    episode_last: jax.Array  # [C, E] int32, slot of the last step of t's episode (once it has ended)
     final_ref: jax.Array  # [C, E] int32, side-table row of the reached state where truncated
     final_state: jax.Array  # [S, E, state_dim]
     final_obs: jax.Array  # [S, E, n_agents, obs_dim] or [S, E, 0]
@@ -56,7 +59,13 @@ class Batch:
     reward: jax.Array  # [B]
     terminal: jax.Array  # [B] bool
     truncated: jax.Array  # [B] bool
-    returns_to_go: jax.Array  # [B]
+    returns_to_go: jax.Array  # [B], -inf while the episode runs
+    # The state its episode ended in (valid where returns_to_go is finite): lets a learner add the
+    # bootstrap gamma^steps_to_tail * V(tail) to R where the episode was truncated rather than terminated.
+    tail_obs_history: jax.Array  # [B, n_agents, h, obs_dim]
+    tail_global_state: jax.Array  # [B, state_dim]
+    steps_to_tail: jax.Array  # [B] float: env steps from t to the episode's end
+    tail_truncated: jax.Array  # [B] bool: the episode ended by its time limit
 
     @property
     def obs(self) -> jax.Array:
@@ -115,6 +124,7 @@ def make_replay_buffer(env: MultiAgentEnv, buffer_size: int, n_envs: int, histor
             truncated=zeros(capacity, n_envs, dtype=bool),
             t_in_episode=zeros(capacity, n_envs, dtype=jnp.int32),
             returns_to_go=jnp.full((capacity, n_envs), NOT_YET, jnp.float32),
+            episode_last=zeros(capacity, n_envs, dtype=jnp.int32),
             final_ref=zeros(capacity, n_envs, dtype=jnp.int32),
             final_state=zeros(side, n_envs, state_dim),
             final_obs=zeros(side, n_envs, *obs_shape),
@@ -169,10 +179,32 @@ def make_replay_buffer(env: MultiAgentEnv, buffer_size: int, n_envs: int, histor
         in_episode = back[:, None] <= t_last[None, :]  # [L, E]
         returns = discounted_returns(jnp.where(in_episode, rewards, 0.0), gamma)
         write = jnp.logical_and(in_episode, done[None, :])
-        return buf.replace(returns_to_go=buf.returns_to_go.at[slots].set(jnp.where(write, returns, buf.returns_to_go[slots])))
+        rtg = buf.returns_to_go.at[slots].set(jnp.where(write, returns, buf.returns_to_go[slots]))
+        last = buf.episode_last.at[slots].set(jnp.where(write, buf.head, buf.episode_last[slots]))
+        return buf.replace(returns_to_go=rtg, episode_last=last)
 
     def observations(states: jax.Array, stored_obs: jax.Array) -> jax.Array:
         return stored_obs if store_obs else env.obs_from_global(states)
+
+    def window(buf: BufferState, t: jax.Array, col: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """States [B, h+1, S] and observations [B, n_agents, h+1, obs_dim] at times t-h+1 .. t+1.
+
+        Time t+1 is the state reached from t (the side table's pre-reset state after a truncation);
+        entries before the episode start of t are zero.
+        """
+        offsets = jnp.arange(-(history_len - 1), 2)  # entry j is at time t + offsets[j]
+        slots = (t[:, None] + offsets[None, :]) % capacity  # [B, h+1]
+        states = buf.global_state[slots, col[:, None]]
+        truncated = buf.truncated[t, col]
+        final_row = buf.final_ref[t, col]
+        next_state = jnp.where(truncated[:, None], buf.final_state[final_row, col], states[:, -1])
+        states = states.at[:, -1].set(next_state)
+        obs = observations(states, buf.obs[slots, col[:, None]])  # [B, h+1, n_agents, obs_dim]
+        if store_obs:
+            obs = obs.at[:, -1].set(jnp.where(truncated[:, None, None], buf.final_obs[final_row, col], obs[:, -1]))
+        valid = (-offsets)[None, :] <= buf.t_in_episode[t, col][:, None]  # same episode as t
+        obs = jnp.where(valid[:, :, None, None], obs, 0.0)
+        return states, jnp.swapaxes(obs, 1, 2)
 
     def sample(buf: BufferState, key: jax.Array, batch_size: int) -> Batch:
         """Uniform over written slots except the newest (whose next slot is not written yet)."""
@@ -183,34 +215,25 @@ def make_replay_buffer(env: MultiAgentEnv, buffer_size: int, n_envs: int, histor
         limit = jnp.where(buf.size < capacity, buf.size, buf.size - history_len + 1)
         back = jax.random.randint(back_key, (batch_size,), 1, jnp.maximum(limit, 2))
         t = (buf.head - 1 - back) % capacity
-        t_ep = buf.t_in_episode[t, col]
-        terminal, truncated = buf.terminal[t, col], buf.truncated[t, col]
-        # History: times t-h+1 .. t+1 (h + 1 slots); entry j is at offset j - (h - 1) from t.
-        offsets = jnp.arange(-(history_len - 1), 2)
-        slots = (t[:, None] + offsets[None, :]) % capacity  # [B, h+1]
-        states = buf.global_state[slots, col[:, None]]  # [B, h+1, S]
-        stored = buf.obs[slots, col[:, None]]
-        final_row = buf.final_ref[t, col]
-        final_state = buf.final_state[final_row, col]
-        next_state = jnp.where(truncated[:, None], final_state, states[:, -1])
-        states = states.at[:, -1].set(next_state)
-        obs = observations(states, stored)  # [B, h+1, n_agents, obs_dim]
-        if store_obs:
-            obs = obs.at[:, -1].set(jnp.where(truncated[:, None, None], buf.final_obs[final_row, col], obs[:, -1]))
-        # Entry j (time t + offsets[j]) belongs to the episode of t when -offsets[j] <= t_in_episode[t].
-        valid = (-offsets)[None, :] <= t_ep[:, None]  # [B, h+1]
-        obs = jnp.where(valid[:, :, None, None], obs, 0.0)
-        obs = jnp.swapaxes(obs, 1, 2)  # [B, n_agents, h+1, obs_dim]
+        states, obs = window(buf, t, col)
+        # The episode's end, for bootstrapping the return-to-go of truncated episodes (SPEC 1.5, choice).
+        last = buf.episode_last[t, col]
+        tail_states, tail_obs = window(buf, last, col)
+        steps_to_tail = (buf.t_in_episode[last, col] + 1 - buf.t_in_episode[t, col]).astype(jnp.float32)
         return Batch(
             obs_history=obs[:, :, :-1],
             next_obs_history=obs[:, :, 1:],
             global_state=states[:, -2],
-            next_global_state=next_state,
+            next_global_state=states[:, -1],
             actions=buf.actions[t, col],
             reward=buf.reward[t, col],
-            terminal=terminal,
-            truncated=truncated,
+            terminal=buf.terminal[t, col],
+            truncated=buf.truncated[t, col],
             returns_to_go=buf.returns_to_go[t, col],
+            tail_obs_history=tail_obs[:, :, 1:],
+            tail_global_state=tail_states[:, -1],
+            steps_to_tail=steps_to_tail,
+            tail_truncated=buf.truncated[last, col],
         )
 
     nbytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(jax.eval_shape(init)))

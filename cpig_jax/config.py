@@ -58,6 +58,7 @@ class Config:
     n_boundaries: int = 40  # M
     sample_steps: int = 1  # consistency sampling steps when acting (1 = one-step generation)
     ref_weighting: str = "uniform"  # lambda(tau) in eq. 12: "uniform" | "karras"
+    reference_bootstrap: bool = True  # R of a time-limited episode + gamma^k min Q_target at its end (choice)
     q_normalize: bool = True  # divide the policy loss by stop_grad(mean |Q|) (CPQL/TD3+BC style) (choice)
     grad_clip: float = 2.0  # global-norm gradient clip [CPQL]
     dead_code_threshold: float = 0.0  # restart codes whose EMA count falls below this (0 = off)

@@ -72,6 +72,18 @@ def test_sample_next_state_and_histories():
         else:  # first step of an episode: the history is zero before it
             assert np.all(prev == 0.0)
         np.testing.assert_array_equal(np.asarray(batch.next_obs_history)[rows, :, 0], np.broadcast_to(ts.obs, prev.shape))
+        # The episode's end for the bootstrap of R: episode 1 was truncated after step 3, episode 2 terminated.
+        if t < 4:
+            assert np.all(np.asarray(batch.tail_truncated)[rows])
+            np.testing.assert_array_equal(np.asarray(batch.steps_to_tail)[rows], 4 - T_IN_EPISODE[t])
+            tail = np.asarray(history[3][1].final_global_state)
+            np.testing.assert_array_equal(np.asarray(batch.tail_global_state)[rows], np.broadcast_to(tail, (rows.size, 3)))
+            tail_obs = np.asarray(batch.tail_obs_history)[rows]
+            np.testing.assert_array_equal(tail_obs[:, :, -1], np.broadcast_to(history[3][1].final_obs, (rows.size, 2, 4)))
+            np.testing.assert_array_equal(tail_obs[:, :, 0], np.broadcast_to(history[3][0].obs, (rows.size, 2, 4)))
+        elif t < 6:
+            assert not np.any(np.asarray(batch.tail_truncated)[rows])
+            np.testing.assert_array_equal(np.asarray(batch.steps_to_tail)[rows], 2 - T_IN_EPISODE[t])
     newest = np.asarray(history[-1][0].global_state)
     assert not np.any(np.all(states == newest, axis=-1)), "the newest slot has no next state yet"
 

@@ -185,17 +185,34 @@ def make_cpig(
         target_params = tree_ema(learner.critic_target, params, 1.0 - hp.tau)
         return learner.replace(critic=params, critic_opt=opt, critic_target=target_params), {"critic_loss": loss}
 
+    def bootstrapped_returns(learner: CPIGLearner, batch: Batch, psi_tail, masks, key: jax.Array, hp: HParams):
+        """R + gamma^k min_i Q_target_i(s_T, u_T) where the episode hit its time limit at T = t + k.
+
+        The stored return-to-go stops at the time limit while Q bootstraps through it, so without this tail
+        R >= Q would hold for nearly every old sample of a time-limited task (a choice; see README).
+        """
+        if not config.reference_bootstrap:
+            return batch.returns_to_go
+        tail_obs = jnp.swapaxes(batch.tail_obs_history[..., -1, :], 0, 1)
+        tail_actions = over_agents(policy.sample)(learner.actor_ema, tail_obs, psi_tail, masks, jax.random.split(key, n_agents))
+        tail_actions = jnp.swapaxes(tail_actions * action_mask[:, None], 0, 1)
+        tail_q = jnp.min(critic.apply(learner.critic_target, batch.tail_global_state, tail_actions), axis=0)
+        tail = jnp.where(batch.tail_truncated, hp.gamma**batch.steps_to_tail * tail_q, 0.0)
+        return batch.returns_to_go + jax.lax.stop_gradient(tail)
+
     def update(learner: CPIGLearner, batch: Batch, key: jax.Array, hp: HParams):
-        code_key, mask_key, actor_key, critic_key = jax.random.split(key, 4)
+        code_key, mask_key, actor_key, critic_key, tail_key = jax.random.split(key, 5)
         metrics = {}
         if use_intention:
             learner, metrics = update_intention(learner, batch, hp, code_key)
         else:
             metrics = {k: jnp.zeros(()) for k in ("vq_loss", "recon_loss", "perplexity", "code_usage")}
-        both = jnp.stack([batch.obs_history, batch.next_obs_history])  # [2, B, n_agents, h, obs_dim]
-        psi, psi_next = infer_psi(learner, jnp.moveaxis(both, 2, 0)).swapaxes(0, 1)  # each [n_agents, B, m]
+        histories = jnp.stack([batch.obs_history, batch.next_obs_history, batch.tail_obs_history])
+        psi, psi_next, psi_tail = infer_psi(learner, jnp.moveaxis(histories, 2, 0)).swapaxes(0, 1)
         batch_size = batch.reward.shape[0]
-        masks = jax.random.bernoulli(mask_key, hp.mask_keep_prob, (2, n_agents, batch_size)).astype(jnp.float32)
+        masks = jax.random.bernoulli(mask_key, hp.mask_keep_prob, (3, n_agents, batch_size)).astype(jnp.float32)
+        if use_reference:
+            batch = batch.replace(returns_to_go=bootstrapped_returns(learner, batch, psi_tail, masks[2], tail_key, hp))
         learner, actor_metrics = update_actors(learner, batch, psi, masks[0], actor_key, hp)
         learner, critic_metrics = update_critics(learner, batch, psi_next, masks[1], critic_key, hp)
         return learner, {**metrics, **actor_metrics, **critic_metrics}

@@ -1,0 +1,178 @@
+"""Training speed: milliseconds per training iteration and env steps per second, per algorithm and seed count.
+
+An iteration is the paper's Table II unit by default: one env step of each of `--n-envs` envs plus
+`--updates-per-step` gradient updates of all agents (defaults 1 and 1), batch 256, the paper's network sizes.
+Timing: the jitted, seed-vmapped chunk (`Trainer.train_chunk_batch`, learning on, after a warm-up chunk that
+fills the buffer), compiled and run once before timing, `block_until_ready`, median of `--repeats` calls;
+the chunk's evaluation is timed on its own (jit(vmap(evaluate))) and subtracted, so the number is the
+training iteration alone.
+
+Usage: python experiments/bench_train.py [--env navigation] [--algos cpig,hatd3|all] [--seeds 1,5]
+       [--iters 100] [--repeats 3] [--n-envs 1] [--updates-per-step 1] [--set key=value ...] [--out FILE.md]
+       [--smoke]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import envs
+from cpig_jax.algos import make_algorithm
+from cpig_jax.config import ALGOS, Config, make_hparams, paper_config, validate
+from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+
+SMOKE = dict(
+    actor_hidden=16, actor_layers=2, critic_hidden=(16, 16), code_dim=4, encoder_hidden=8, decoder_hidden=(8,),
+    batch_size=16, buffer_size=400, eval_episodes=2,
+)  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class Timing:
+    env: str
+    algo: str
+    seeds: int
+    ms_per_iter: float  # median wall time of one training iteration (all seeds together)
+    env_steps_per_s: float  # env steps of all seeds per second
+    compile_s: float  # first call of the learning chunk (compilation + one run)
+
+
+def median_seconds(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def available_algos() -> list[str]:
+    """Algorithms the registry can build right now (ALGOS may list some still being written)."""
+    env = envs.make("navigation")
+    ok = []
+    for algo in ALGOS:
+        try:
+            make_algorithm(Config(algo=algo), env)
+        except ValueError:
+            continue
+        ok.append(algo)
+    return ok
+
+
+def time_training(config: Config, n_seeds: int, repeats: int) -> Timing:
+    """Time one learning chunk of `config.iters_per_chunk` iterations for `n_seeds` vmapped seeds."""
+    env = envs.make(config.env, config.reward, **config.env_kwargs)
+    trainer = make_trainer(config, env)
+    hparams = stack_hparams([make_hparams(config)] * n_seeds)
+    state = trainer.init_batch(seed_keys(list(range(n_seeds))), hparams)
+    for _ in range(max(config.warmup_chunks, 1)):
+        state, _ = trainer.train_chunk_batch(state, False)
+    start = time.perf_counter()
+    state, metrics = trainer.train_chunk_batch(state, True)
+    jax.block_until_ready(metrics)
+    compile_s = time.perf_counter() - start
+
+    holder = {"state": state}
+
+    def chunk():
+        holder["state"], m = trainer.train_chunk_batch(holder["state"], True)
+        return m
+
+    evaluate = jax.jit(jax.vmap(trainer.evaluate))
+    eval_keys = jax.vmap(jax.random.key)(np.arange(n_seeds))
+    jax.block_until_ready(evaluate(holder["state"], eval_keys))
+    chunk_s = median_seconds(chunk, repeats)
+    eval_s = median_seconds(lambda: evaluate(holder["state"], eval_keys), repeats)
+    iter_s = max(chunk_s - eval_s, 0.0) / config.iters_per_chunk
+    steps = config.n_envs * n_seeds
+    return Timing(config.env, config.algo, n_seeds, 1e3 * iter_s, steps / iter_s if iter_s else float("inf"), compile_s)
+
+
+def parse_set(items: list[str]) -> dict:
+    fields = {f.name: f for f in dataclasses.fields(Config)}
+    out = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in fields:
+            raise SystemExit(f"--set {item}: unknown Config field {key!r}")
+        default = getattr(Config(), key)
+        if isinstance(default, tuple):
+            out[key] = tuple(int(v) for v in value.split(","))
+        elif isinstance(default, bool):
+            out[key] = value.lower() in ("1", "true", "yes")
+        else:
+            out[key] = type(default)(value)
+    return out
+
+
+def markdown(rows: list[Timing], command: str) -> str:
+    dev = jax.devices()[0]
+    lines = [
+        f"- date: {datetime.date.today().isoformat()}; device: {dev.device_kind} ({dev.platform}), "
+        f"{os.cpu_count()} cores; jax {jax.__version__}; python {platform.python_version()}",
+        f"- command: `{command}`",
+        "",
+        "| env | algo | seeds | ms / iteration | env steps / s | compile + first chunk (s) |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.env} | {r.algo} | {r.seeds} | {r.ms_per_iter:.2f} | {r.env_steps_per_s:,.0f} | {r.compile_s:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> list[Timing]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="navigation")
+    parser.add_argument("--algos", default="cpig", help="comma list, or 'all' (every algorithm implemented)")
+    parser.add_argument("--seeds", default="1,5")
+    parser.add_argument("--iters", type=int, default=100, help="iterations per timed chunk")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--n-envs", type=int, default=1)
+    parser.add_argument("--updates-per-step", type=int, default=1)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--out", type=Path, help="append the markdown table to this file")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes (used by the tests)")
+    args = parser.parse_args(argv)
+    algos = available_algos() if args.algos == "all" else args.algos.split(",")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    overrides = parse_set(args.set)
+    if args.smoke:
+        overrides = {**SMOKE, **overrides}
+        args.iters, args.repeats, seeds = 5, 1, [1]
+    rows = []
+    for algo in algos:
+        eval_every = args.iters * args.n_envs
+        config = paper_config(
+            args.env, algo=algo, n_envs=args.n_envs, updates_per_step=args.updates_per_step,
+            eval_every=eval_every, warmup_steps=max(eval_every, overrides.get("batch_size", 256)),
+            total_steps=10 * eval_every, **overrides,
+        )  # fmt: skip
+        config = validate(config)
+        for n in seeds:
+            row = time_training(config, n, args.repeats)
+            rows.append(row)
+            print(f"{row.env:>14} {row.algo:>10} seeds={row.seeds}: {row.ms_per_iter:8.2f} ms/iter "
+                  f"{row.env_steps_per_s:12,.0f} env steps/s (compile {row.compile_s:.1f}s)", flush=True)  # fmt: skip
+    table = markdown(rows, "python experiments/bench_train.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+    print(table)
+    if args.out:
+        with args.out.open("a") as f:
+            f.write(table)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
