@@ -1,0 +1,156 @@
+"""The shared MJX environment class of the multi-agent MuJoCo tasks, and eager option validation.
+
+`MJXEnv` owns what every task has in common: loading the asset (shipped under `assets/`), checking the
+timestep, the agent -> actuator map (by joint name) with the affine map of actions in [-1, 1] onto each
+actuator's ctrlrange, frame-skipped `mjx.step` inside `lax.fori_loop`, and observations as gathers of the
+global state through `obs_index` (so `observe(state) == obs_from_global(global_state(state))` by
+construction; the parity tests check the tables against Gymnasium-Robotics). Subclasses set the physics
+hooks (`reset_state`, `step_state`, `features`) and the observation layout.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs.core import MultiAgentEnv
+from envs.mamujoco import graph
+
+ASSET_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
+REWARD_TYPES = ("dense", "sparse")
+
+
+# ----- eager option validation (outside jit, with the option, the value and the allowed range) -----
+def check_reward(env: str, reward: str) -> str:
+    if reward not in REWARD_TYPES:
+        raise ValueError(f"{env}: reward={reward!r} is not allowed; allowed: {', '.join(REWARD_TYPES)}")
+    return reward
+
+
+def check_int(env: str, option: str, value, low: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+        raise ValueError(f"{env}: {option}={value!r} must be an integer >= {low}")
+    return int(value)
+
+
+def check_float(
+    env: str, option: str, value, low: float = 0.0, high: float = math.inf, *, open_low=False
+) -> float:
+    """A finite-or-infinite real in [low, high] ((low, high] with open_low)."""
+    ok = (
+        isinstance(value, int | float | np.floating) and not isinstance(value, bool) and not math.isnan(value)
+    )
+    ok = ok and (value > low if open_low else value >= low) and value <= high
+    if not ok:
+        bracket = "(" if open_low else "["
+        raise ValueError(f"{env}: {option}={value!r} must be a number in {bracket}{low}, {high}]")
+    return float(value)
+
+
+def check_bool(env: str, option: str, value) -> bool:
+    if not isinstance(value, bool | np.bool_):
+        raise ValueError(f"{env}: {option}={value!r} must be True or False")
+    return bool(value)
+
+
+def check_interval(env: str, option: str, value) -> tuple[float, float]:
+    """An open interval (low, high) with low < high (either end may be infinite)."""
+    try:
+        low, high = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{env}: {option}={value!r} must be a pair (low, high) of numbers with low < high"
+        ) from None
+    if not low < high:
+        raise ValueError(f"{env}: {option}={value!r} must be a pair (low, high) of numbers with low < high")
+    return low, high
+
+
+def load_model(file_name: str, timestep: float) -> mujoco.MjModel:
+    """Compile a shipped asset and check its timestep against the one the task is defined with."""
+    model = mujoco.MjModel.from_xml_path(os.path.join(ASSET_DIR, file_name))
+    if not math.isclose(model.opt.timestep, timestep, rel_tol=1e-9):
+        raise ValueError(f"{file_name}: timestep {model.opt.timestep} != expected {timestep}")
+    return model
+
+
+class MJXEnv(MultiAgentEnv):
+    """Base class of the MJX tasks. Subclasses call `_setup` in `__init__` and implement the hooks."""
+
+    def _setup(
+        self,
+        *,
+        mj_model: mujoco.MjModel,
+        frame_skip: int,
+        partition: Sequence[Sequence[str]],
+        layout: graph.StateLayout,
+        obs_items: Sequence[Sequence[graph.Item]],
+        episode_length: int,
+    ) -> None:
+        self.mj_model = mj_model
+        self.model = mjx.put_model(mj_model)
+        # A fresh mjx.Data (zeros, qpos0) that resets start from; put_data of MjData matches C defaults.
+        self._template = mjx.put_data(mj_model, mujoco.MjData(mj_model))
+        self.frame_skip = frame_skip
+        self.dt = frame_skip * float(mj_model.opt.timestep)
+        self.partition = tuple(tuple(part) for part in partition)
+        self.n_agents = len(self.partition)
+        self.act_sizes = tuple(len(part) for part in self.partition)
+        self.actuator_index = graph.actuator_table(mj_model, self.partition)
+        if not np.all(mj_model.actuator_ctrllimited):
+            raise ValueError(f"{self.name}: every actuator needs a ctrlrange to map actions in [-1, 1] onto")
+        low, high = mj_model.actuator_ctrlrange[:, 0], mj_model.actuator_ctrlrange[:, 1]
+        self._ctrl_mid = jnp.asarray((low + high) / 2, jnp.float32)
+        self._ctrl_half = jnp.asarray((high - low) / 2, jnp.float32)
+        # Position of actuator k in the flattened [n_agents, act_dim] action array: ctrl is one gather.
+        flat = np.zeros(mj_model.nu, np.int32)
+        for (agent, slot), act in np.ndenumerate(self.actuator_index):
+            if act >= 0:
+                flat[act] = agent * self.act_dim + slot
+        self._action_of_actuator = jnp.asarray(flat)
+        self.layout = layout
+        self.state_dim = layout.size
+        self.obs_sizes = tuple(len(items) for items in obs_items)
+        self.obs_index = graph.index_table(layout, obs_items)
+        self.episode_length = episode_length
+
+    # ----- shared pieces of the hooks -----
+    def ctrl_from_actions(self, actions: jax.Array) -> jax.Array:
+        """[n_agents, act_dim] actions in [-1, 1] -> [nu] ctrl inside each actuator's ctrlrange."""
+        per_actuator = actions.reshape(-1)[self._action_of_actuator]
+        return self._ctrl_mid + self._ctrl_half * per_actuator
+
+    def physics_step(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+        """`frame_skip` MJX steps under a constant ctrl (MujocoEnv.do_simulation)."""
+        data = data.replace(ctrl=ctrl.astype(data.ctrl.dtype))
+
+        def substep(_, d):
+            # Under jax_enable_x64 mjx.step returns some int64 fields for int32 inputs: keep the carry's
+            # dtypes (a no-op in the default float32 mode).
+            return jax.tree.map(lambda new, old: new.astype(old.dtype), mjx.step(self.model, d), d)
+
+        return jax.lax.fori_loop(0, self.frame_skip, substep, data)
+
+    def initial_data(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
+        t = self._template
+        return t.replace(qpos=jnp.asarray(qpos, t.qpos.dtype), qvel=jnp.asarray(qvel, t.qvel.dtype))
+
+    def features(self, state) -> dict[str, jax.Array]:
+        """Feature name -> array of rows, the material the global state layout picks from."""
+        raise NotImplementedError
+
+    # ----- MultiAgentEnv hooks -----
+    def global_state(self, state) -> jax.Array:
+        return self.layout.assemble(self.features(state), jnp).astype(jnp.float32)
+
+    def agent_obs(self, state) -> jax.Array:
+        index = jnp.asarray(self.obs_index)
+        gathered = jnp.take(self.global_state(state), jnp.maximum(index, 0), axis=-1)
+        return jnp.where(index >= 0, gathered, 0.0)
