@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 
 ALGOS = ("cpig", "cpig_wo_cp", "cpig_wo_ig", "cpig_wo_sr", "cpig_dm", "cpig_dpm", "hatd3", "hasac", "mappo")
+ON_POLICY_ALGOS = ("mappo",)
 MPE_ENVS = ("navigation", "reference")
 
 
@@ -75,14 +76,52 @@ class Config:
     vq_decay: float = 0.99  # EMA decay of the codebook (mu = 1 - decay)
     mask_keep_prob: float = 0.8  # P(M = 1) during training (choice; see SPEC 1.4)
     exploration_noise: float = 0.1  # std of Gaussian noise added to training actions (choice)
+    # --- diffusion policies of cpig_dm / cpig_dpm (SPEC 1.7; Diffusion-QL's "vp" schedule) ---
+    diffusion_steps: int = 10  # N, DDPM denoising steps (Diffusion-QL: 5; the paper's DM timings suggest ~10)
+    diffusion_beta_min: float = 0.1  # VP schedule beta(t) = beta_min + t (beta_max - beta_min) [Diffusion-QL]
+    diffusion_beta_max: float = 10.0
+    dpm_steps: int = 2  # DPM-Solver steps of cpig_dpm (order 2: 2 model calls each, +1 final denoise)
+    dpm_order: int = 2  # DPM-Solver order: 1 (= DDIM) or 2 (DPM-Solver-2)
+    # --- HARL baselines hatd3 / hasac (SPEC 2; HARL MAMuJoCo defaults) ---
+    harl_hidden: tuple[int, ...] = (256, 256)  # actor and twin-critic MLP widths (ReLU) [HARL]
+    harl_fixed_order: bool = False  # agents in order 0..n-1, not a fresh random order [HARL fixed_order]
+    hatd3_policy_noise: float = 0.2  # std of the target policy smoothing noise [TD3, HARL]
+    hatd3_noise_clip: float = 0.5  # the smoothing noise is clipped to [-noise_clip, noise_clip]
+    hatd3_policy_delay: int = 2  # actor and target updates every this many critic updates
+    hasac_alpha_init: float = 0.2  # initial temperature of every agent (and of the critic's joint alpha)
+    hasac_alpha_lr: float = 3e-4  # Adam learning rate of log alpha [HARL]
+    hasac_log_std_min: float = -20.0  # log-std clip of the squashed Gaussian [HARL, SAC]
+    hasac_log_std_max: float = 2.0
+    # --- MAPPO (on-policy; Yu et al. 2022) ---
+    mappo_hidden: tuple[int, ...] = (64, 64)  # actor and value MLP widths (ReLU) [MAPPO, MPE]
+    mappo_rollout_length: int = 25  # env steps per env in one rollout; one iteration = one rollout + update
+    mappo_epochs: int = 10  # PPO epochs over each rollout [MAPPO, MPE]
+    mappo_minibatches: int = 1  # minibatches per epoch [MAPPO]
+    mappo_clip: float = 0.2  # PPO ratio clip epsilon [MAPPO]
+    mappo_value_clip: float = 0.2  # value clipping range (in normalised value units) [MAPPO]
+    mappo_gae_lambda: float = 0.95  # GAE lambda [MAPPO]
+    mappo_entropy_coef: float = 0.01  # entropy bonus weight [MAPPO]
+    mappo_huber_delta: float = 10.0  # Huber loss delta of the value loss [MAPPO]
+    mappo_grad_clip: float = 10.0  # global-norm gradient clip [MAPPO]
+    mappo_value_norm: bool = True  # normalise value targets by running mean/std (MAPPO's ValueNorm)
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
         return dict(self.env_options)
 
     @property
+    def on_policy(self) -> bool:
+        """On-policy algorithms collect a rollout per iteration and use no replay buffer or warm-up."""
+        return self.algo in ON_POLICY_ALGOS
+
+    @property
+    def steps_per_iteration(self) -> int:
+        """Env steps per seed in one trainer iteration: n_envs (off-policy), n_envs x rollout (on-policy)."""
+        return self.n_envs * (self.mappo_rollout_length if self.on_policy else 1)
+
+    @property
     def iters_per_chunk(self) -> int:
-        return self.eval_every // self.n_envs
+        return self.eval_every // self.steps_per_iteration
 
     @property
     def n_chunks(self) -> int:
@@ -90,7 +129,7 @@ class Config:
 
     @property
     def warmup_chunks(self) -> int:
-        return math.ceil(self.warmup_steps / self.eval_every)
+        return 0 if self.on_policy else math.ceil(self.warmup_steps / self.eval_every)
 
     def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
@@ -197,10 +236,13 @@ def validate(config: Config) -> Config:
             raise ConfigError(f"{name}={value!r}: must be a non-empty list of integers >= 1")
     for name in SWEEPABLE:
         _check_hparam(name, getattr(config, name))
+    _validate_variants(config)
     try:
         env = envs.make(config.env, config.reward, **config.env_kwargs)
     except (ValueError, TypeError) as err:
         raise ConfigError(f"env_options={dict(config.env_options)!r}: {err}") from None
+    if config.on_policy:  # no replay buffer and no warm-up: the buffer checks below do not apply
+        return config
     per_env = config.buffer_size // config.n_envs
     if per_env < 2 * env.episode_length:
         raise ConfigError(
@@ -215,11 +257,80 @@ def validate(config: Config) -> Config:
     return config
 
 
+def _validate_variants(config: Config) -> None:
+    """Fields of the policy variants and the baselines (hatd3, hasac, mappo)."""
+    _positive_int(
+        config, "diffusion_steps", "dpm_steps", "hatd3_policy_delay", "mappo_rollout_length", "mappo_epochs",
+        "mappo_minibatches",
+    )  # fmt: skip
+    if config.dpm_order not in (1, 2):
+        raise ConfigError(f"dpm_order={config.dpm_order!r}: allowed: 1, 2")
+    if not 0.0 < config.diffusion_beta_min < config.diffusion_beta_max:
+        raise ConfigError(
+            f"diffusion_beta_min={config.diffusion_beta_min}, "
+            f"diffusion_beta_max={config.diffusion_beta_max}: need 0 < beta_min < beta_max"
+        )
+    for name in ("harl_hidden", "mappo_hidden"):
+        value = getattr(config, name)
+        if not value or not all(isinstance(v, int) and v >= 1 for v in value):
+            raise ConfigError(f"{name}={value!r}: must be a non-empty list of integers >= 1")
+    for name in ("hatd3_policy_noise", "hatd3_noise_clip", "mappo_value_clip", "mappo_entropy_coef"):
+        if not getattr(config, name) >= 0:
+            raise ConfigError(f"{name}={getattr(config, name)!r}: must be >= 0")
+    for name in ("hasac_alpha_init", "hasac_alpha_lr", "mappo_clip", "mappo_huber_delta", "mappo_grad_clip"):
+        if not getattr(config, name) > 0:
+            raise ConfigError(f"{name}={getattr(config, name)!r}: must be > 0")
+    if not config.hasac_log_std_min < config.hasac_log_std_max:
+        raise ConfigError(
+            f"hasac_log_std_min={config.hasac_log_std_min}, hasac_log_std_max={config.hasac_log_std_max}: "
+            "need min < max"
+        )
+    if not 0.0 <= config.mappo_gae_lambda <= 1.0:
+        raise ConfigError(f"mappo_gae_lambda={config.mappo_gae_lambda!r}: must lie in [0, 1]")
+    if config.on_policy:
+        if config.eval_every % config.steps_per_iteration:
+            raise ConfigError(
+                f"eval_every={config.eval_every}: must be a multiple of n_envs x mappo_rollout_length = "
+                f"{config.steps_per_iteration} (one on-policy iteration = one rollout of every env)"
+            )
+        samples = config.n_envs * config.mappo_rollout_length
+        if samples % config.mappo_minibatches:
+            raise ConfigError(
+                f"mappo_minibatches={config.mappo_minibatches}: must divide "
+                f"n_envs x mappo_rollout_length = {samples}"
+            )
+
+
+# Per-algorithm settings of the papers the baselines follow, applied by `paper_config` before its `changes`.
+# HATD3 / HASAC: HARL's MAMuJoCo settings (SPEC 2): batch 1000, 20 envs, 50 updates per 50 vector steps.
+ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "hatd3": dict(actor_lr=5e-4, critic_lr=1e-3, batch_size=1000, n_envs=20, updates_per_step=1),
+    "hasac": dict(actor_lr=1e-3, critic_lr=1e-3, batch_size=1000, n_envs=20, updates_per_step=1),
+}
+# MAPPO: the MAPPO paper's MPE settings (it uses 128 envs; 40 x 25 steps make one rollout per 1000-step
+# evaluation period); HARL's tuned MAMuJoCo settings (HalfCheetah 2x3; HARL's rollout is 200 steps, 250 here
+# so that 20 envs x 250 divides the 10000-step evaluation period).
+MAPPO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "mpe": dict(
+        actor_lr=7e-4, critic_lr=7e-4, n_envs=40, mappo_rollout_length=25, mappo_epochs=10, mappo_clip=0.2,
+    ),
+    "mujoco": dict(
+        actor_lr=5e-4, critic_lr=5e-4, n_envs=20, mappo_rollout_length=250, mappo_epochs=15, mappo_clip=0.05,
+        mappo_hidden=(128, 128, 128),
+    ),
+}  # fmt: skip
+
+
 def paper_config(env: str, reward: str = "dense", **changes: Any) -> Config:
     """The paper's settings for `env` (MPE: 2M steps, eval every 1000 steps x 20 episodes;
-    MuJoCo: 5M steps, eval every 10000 steps x 40 episodes), with `changes` applied."""
+    MuJoCo: 5M steps, eval every 10000 steps x 40 episodes), then the baseline's own settings when
+    `changes["algo"]` is one (ALGO_DEFAULTS, MAPPO_DEFAULTS), then `changes`."""
     if env in MPE_ENVS:
         base = Config(env=env, reward=reward, total_steps=2_000_000, eval_every=1_000, eval_episodes=20)
     else:
         base = Config(env=env, reward=reward, total_steps=5_000_000, eval_every=10_000, eval_episodes=40)
+    algo = changes.get("algo", base.algo)
+    if algo == "mappo":
+        base = dataclasses.replace(base, **MAPPO_DEFAULTS["mpe" if env in MPE_ENVS else "mujoco"])
+    base = dataclasses.replace(base, **ALGO_DEFAULTS.get(algo, {}))
     return dataclasses.replace(base, **changes)

@@ -2,15 +2,17 @@
 
 `make_trainer(config, env)` returns a `Trainer` of pure functions:
 - `init(key, hparams) -> TrainState` for ONE seed / sweep point,
-- `train_chunk(state, learn) -> (state, metrics)`: `config.iters_per_chunk` iterations, each stepping the
-  `n_envs` training envs once, storing the transitions and (when `learn`) running `updates_per_step`
-  gradient updates, followed by an evaluation of `eval_episodes` episodes (mask on, no noise).
+- `train_chunk(state, learn) -> (state, metrics)`: `config.iters_per_chunk` iterations followed by an
+  evaluation of `eval_episodes` episodes (mask on, no noise). An off-policy iteration steps the `n_envs`
+  training envs once, stores the transitions and (when `learn`) runs `updates_per_step` gradient updates;
+  an on-policy iteration (`algo.rollout_length > 0`) collects `rollout_length` steps of every env in an
+  inner scan and (when `learn`) runs `algo.update_rollout` on them, with no replay buffer. Either way a
+  chunk covers `eval_every` env steps per seed (`config.steps_per_iteration` per iteration).
 and batched, jitted versions over a leading seed/sweep axis (`init_batch`, `train_chunk_batch`), with the
 TrainState donated so the replay buffer is updated in place.
 """
 
 from __future__ import annotations
-
 
 from typing import Any, Callable, NamedTuple
 
@@ -19,6 +21,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from cpig_jax.algos import make_algorithm
+from cpig_jax.algos.base import Trajectory
 from cpig_jax.buffer import BufferState, make_replay_buffer
 from cpig_jax.config import Config, HParams
 from envs.core import MultiAgentEnv, TimeStep
@@ -35,7 +38,7 @@ class RolloutState:
 @struct.dataclass
 class TrainState:
     learner: Any
-    buffer: BufferState
+    buffer: BufferState | None  # None for on-policy algorithms
     rollout: RolloutState
     key: jax.Array
     env_steps: jax.Array  # [] int32, env steps taken per seed so far
@@ -68,7 +71,17 @@ def reset_rollout(env: MultiAgentEnv, key: jax.Array, n: int, history_len: int) 
 
 def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
     algo = make_algorithm(config, env)
-    buffer = make_replay_buffer(env, config.buffer_size, config.n_envs, config.history_len)
+    on_policy = algo.rollout_length > 0
+    expected = config.mappo_rollout_length if config.on_policy else 0
+    if algo.rollout_length != expected or on_policy != (algo.update_rollout is not None):
+        raise ValueError(
+            f"algo {algo.name!r}: rollout_length={algo.rollout_length}, update_rollout set: "
+            f"{algo.update_rollout is not None}; config.on_policy={config.on_policy} expects "
+            f"rollout_length={expected}"
+        )
+    buffer = None
+    if not on_policy:
+        buffer = make_replay_buffer(env, config.buffer_size, config.n_envs, config.history_len)
     n_envs, h = config.n_envs, config.history_len
     scalar_info = sorted(k for k, v in jax.eval_shape(env.reset, jax.random.key(0))[1].info.items() if v.shape == ())
 
@@ -77,29 +90,25 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         _, rollout = reset_rollout(env, env_key, n_envs, h)
         return TrainState(
             learner=algo.init(learner_key, hparams),
-            buffer=buffer.init(),
+            buffer=None if buffer is None else buffer.init(),
             rollout=rollout,
             key=key,
             env_steps=jnp.zeros((), jnp.int32),
             hparams=hparams,
         )
 
-    def env_step(state: TrainState, key: jax.Array, learn: bool) -> tuple[TrainState, dict]:
-        """Act in every training env once and store the transitions."""
-        act_key, step_key = jax.random.split(key)
-        ro = state.rollout
+    def behaviour_actions(state: TrainState, key: jax.Array, learn: bool) -> jax.Array:
+        """Exploring policy actions of every training env, or uniform random ones in warm-up chunks."""
         if learn:
-            act_keys = jax.random.split(act_key, n_envs)
-            actions = jax.vmap(algo.act, in_axes=(None, 0, 0, None, None))(
-                state.learner, ro.obs_history, act_keys, state.hparams, True
+            act_keys = jax.random.split(key, n_envs)
+            return jax.vmap(algo.act, in_axes=(None, 0, 0, None, None))(
+                state.learner, state.rollout.obs_history, act_keys, state.hparams, True
             )
-        else:  # warm-up: uniform random actions
-            actions = jax.vmap(env.random_actions)(jax.random.split(act_key, n_envs))
-        t_in_episode = ro.env_state.step
-        env_state, ts = jax.vmap(env.step)(ro.env_state, actions, jax.random.split(step_key, n_envs))
-        buf = buffer.add(
-            state.buffer, ro.global_state, ro.obs_history[:, :, -1], t_in_episode, actions, ts, state.hparams.gamma
-        )
+        return jax.vmap(env.random_actions)(jax.random.split(key, n_envs))
+
+    def advance(ro: RolloutState, actions: jax.Array, key: jax.Array) -> tuple[RolloutState, TimeStep, dict]:
+        """Step every training env once; episode statistics of the episodes that ended."""
+        env_state, ts = jax.vmap(env.step)(ro.env_state, actions, jax.random.split(key, n_envs))
         ep_return = ro.episode_return + ts.reward
         done = ts.done.astype(jnp.float32)
         stats = {"episodes": jnp.sum(done), "return_sum": jnp.sum(done * ep_return)}
@@ -111,7 +120,36 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
             global_state=ts.global_state,
             episode_return=ep_return * (1.0 - done),
         )
+        return rollout, ts, stats
+
+    def env_step(state: TrainState, key: jax.Array, learn: bool) -> tuple[TrainState, dict]:
+        """Act in every training env once and store the transitions (off-policy)."""
+        act_key, step_key = jax.random.split(key)
+        ro = state.rollout
+        actions = behaviour_actions(state, act_key, learn)
+        rollout, ts, stats = advance(ro, actions, step_key)
+        t_in_episode = ro.env_state.step
+        buf = buffer.add(
+            state.buffer, ro.global_state, ro.obs_history[:, :, -1], t_in_episode, actions, ts, state.hparams.gamma
+        )
         return state.replace(buffer=buf, rollout=rollout, env_steps=state.env_steps + n_envs), stats
+
+    def collect_step(state: TrainState, key: jax.Array, learn: bool) -> tuple[TrainState, tuple]:
+        """Act in every training env once and return the transition (on-policy)."""
+        act_key, step_key = jax.random.split(key)
+        ro = state.rollout
+        actions = behaviour_actions(state, act_key, learn)
+        rollout, ts, stats = advance(ro, actions, step_key)
+        transition = Trajectory(
+            obs_history=ro.obs_history,
+            global_state=ro.global_state,
+            actions=actions,
+            reward=ts.reward,
+            terminal=ts.terminal,
+            truncated=ts.truncated,
+            next_global_state=ts.final_global_state,
+        )
+        return state.replace(rollout=rollout, env_steps=state.env_steps + n_envs), (transition, stats)
 
     def learn_step(state: TrainState, key: jax.Array) -> tuple[TrainState, dict]:
         def one_update(learner, k):
@@ -122,7 +160,7 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         learner, metrics = jax.lax.scan(one_update, state.learner, jax.random.split(key, config.updates_per_step))
         return state.replace(learner=learner), jax.tree.map(jnp.mean, metrics)
 
-    def iteration(state: TrainState, learn: bool) -> tuple[TrainState, dict]:
+    def off_policy_iteration(state: TrainState, learn: bool) -> tuple[TrainState, dict]:
         key, env_key, learn_key = jax.random.split(state.key, 3)
         state, stats = env_step(state.replace(key=key), env_key, learn)
         if learn:
@@ -130,6 +168,22 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         else:
             metrics = {k: jnp.zeros(()) for k in algo.metric_names}
         return state, {**stats, **metrics}
+
+    def on_policy_iteration(state: TrainState, learn: bool) -> tuple[TrainState, dict]:
+        key, env_key, learn_key = jax.random.split(state.key, 3)
+        step_keys = jax.random.split(env_key, algo.rollout_length)
+        state, (trajectory, stats) = jax.lax.scan(
+            lambda s, k: collect_step(s, k, learn), state.replace(key=key), step_keys
+        )
+        stats = jax.tree.map(jnp.sum, stats)  # episode counts and sums over the whole rollout
+        if learn:
+            learner, metrics = algo.update_rollout(state.learner, trajectory, learn_key, state.hparams)
+            state = state.replace(learner=learner)
+        else:
+            metrics = {k: jnp.zeros(()) for k in algo.metric_names}
+        return state, {**stats, **metrics}
+
+    iteration = on_policy_iteration if on_policy else off_policy_iteration
 
     def evaluate(state: TrainState, key: jax.Array) -> dict:
         """`eval_episodes` episodes in parallel, deterministic mask M = 1, no exploration noise."""
@@ -178,8 +232,9 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
     init_batch = jax.jit(jax.vmap(init))
     train_chunk_batch = jax.jit(jax.vmap(train_chunk, in_axes=(0, None)), static_argnums=1, donate_argnums=0)
     return Trainer(
-        config, env, init, train_chunk, evaluate, init_batch, train_chunk_batch, buffer.bytes_per_seed
-    )
+        config, env, init, train_chunk, evaluate, init_batch, train_chunk_batch,
+        0 if buffer is None else buffer.bytes_per_seed,
+    )  # fmt: skip
 
 
 def stack_hparams(hparams: list[HParams]) -> HParams:
