@@ -11,11 +11,13 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from cpig_jax import consistency
+from cpig_jax import consistency, diffusion
 from cpig_jax.config import Config
+from cpig_jax.nn import MLP
 
 
 class PolicyModel(NamedTuple):
@@ -47,8 +49,91 @@ def consistency_policy(config: Config, act_dim: int) -> PolicyModel:
     return PolicyModel(init, sample, reference_loss)
 
 
+class DeterministicNet(nn.Module):
+    """mu_theta(o, psi): an MLP (n_layers x hidden, Mish) on [obs, psi * mask, mask], tanh output (MADDPG)."""
+
+    act_dim: int
+    hidden: int = 256
+    n_layers: int = 3
+
+    @nn.compact
+    def __call__(self, obs, psi, guide_mask):
+        batch = obs.shape[:-1]
+        mask = jnp.broadcast_to(jnp.asarray(guide_mask, obs.dtype), batch)
+        psi = jnp.broadcast_to(psi, batch + psi.shape[-1:]).astype(obs.dtype)
+        inputs = jnp.concatenate([obs, psi * mask[..., None], mask[..., None]], axis=-1)
+        return jnp.tanh(MLP(hidden=(self.hidden,) * self.n_layers, out_dim=self.act_dim)(inputs))
+
+
+def deterministic_policy(config: Config, act_dim: int) -> PolicyModel:
+    """CPIG-w/o-CP (paper §Ablation): a deterministic MLP policy on (o, psi), MADDPG-like.
+
+    `sample` ignores its key: exploration is the trainer's Gaussian `exploration_noise`. Its reference loss
+    is the MSE toward the reference action, mean over action dims: the deterministic counterpart of eq. 12
+    (regress the policy onto the actions of B+, as self-imitation learning does); `ema_params` is unused.
+    """
+    net = DeterministicNet(act_dim=act_dim, hidden=config.actor_hidden, n_layers=config.actor_layers)
+
+    def init(key, obs, psi, mask):
+        return net.init(key, obs, psi, mask)["params"]
+
+    def sample(params, obs, psi, mask, key):
+        del key
+        return net.apply({"params": params}, obs, psi, mask)
+
+    def reference_loss(params, ema_params, obs, actions, psi, mask, key):
+        del ema_params, key
+        return jnp.mean((sample(params, obs, psi, mask, None) - actions) ** 2, axis=-1)
+
+    return PolicyModel(init, sample, reference_loss)
+
+
+def diffusion_policy(config: Config, act_dim: int, sampler: str) -> PolicyModel:
+    """CPIG-DM (`sampler="ddpm"`, N = `diffusion_steps` denoising steps, Diffusion-QL) and CPIG-DPM
+    (`sampler="dpm"`, the same model sampled with DPM-Solver in `dpm_steps` steps of order `dpm_order`).
+
+    The reference loss is the DDPM noise-prediction loss on the reference actions (Diffusion-QL's BC loss,
+    `diffusion.noise_prediction_loss`), the diffusion counterpart of eq. 12; `ema_params` is unused there
+    (the learner's EMA copy still gives the TD-target actions, as Diffusion-QL's EMA actor does).
+    """
+    if sampler not in ("ddpm", "dpm"):
+        raise ValueError(f"sampler={sampler!r}: allowed: ddpm, dpm")
+    schedule = diffusion.VPSchedule(
+        n_steps=config.diffusion_steps, beta_min=config.diffusion_beta_min, beta_max=config.diffusion_beta_max
+    )
+    net = diffusion.NoiseNet(act_dim=act_dim, hidden=config.actor_hidden, n_layers=config.actor_layers)
+
+    def eps_fn(params, obs, psi, mask):
+        return lambda x, t: net.apply({"params": params}, obs, x, psi, mask, t)
+
+    def init(key, obs, psi, mask):
+        x, t = jnp.zeros(obs.shape[:-1] + (act_dim,)), jnp.ones(obs.shape[:-1])
+        return net.init(key, obs, x, psi, mask, t)["params"]
+
+    def sample(params, obs, psi, mask, key):
+        shape = obs.shape[:-1] + (act_dim,)
+        if sampler == "ddpm":
+            return diffusion.ddpm_sample(eps_fn(params, obs, psi, mask), key, shape, schedule)
+        return diffusion.dpm_solver_sample(
+            eps_fn(params, obs, psi, mask), key, shape, schedule, config.dpm_steps, order=config.dpm_order
+        )
+
+    def reference_loss(params, ema_params, obs, actions, psi, mask, key):
+        del ema_params
+        return diffusion.noise_prediction_loss(eps_fn(params, obs, psi, mask), actions, key, schedule)
+
+    return PolicyModel(init, sample, reference_loss)
+
+
 def make_policy(config: Config, act_dim: int) -> PolicyModel:
-    """The policy class of `config.algo` (CPIG and its ablations without the CP change use the consistency model)."""
+    """The policy class of `config.algo`: w/o-CP -> deterministic MLP, DM -> DDPM, DPM -> DPM-Solver;
+    CPIG and the other ablations use the consistency model."""
+    if config.algo == "cpig_wo_cp":
+        return deterministic_policy(config, act_dim)
+    if config.algo == "cpig_dm":
+        return diffusion_policy(config, act_dim, "ddpm")
+    if config.algo == "cpig_dpm":
+        return diffusion_policy(config, act_dim, "dpm")
     return consistency_policy(config, act_dim)
 
 

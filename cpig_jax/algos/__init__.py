@@ -1,4 +1,8 @@
-"""Algorithms behind the `Algorithm` interface; `make_algorithm(config, env)` picks by `config.algo`."""
+"""Algorithms behind the `Algorithm` interface; `make_algorithm(config, env)` picks by `config.algo`.
+
+CPIG and its variants share one learner (`cpig.py`) and differ in static switches and the policy class
+(`cpig_jax.policies.make_policy` picks it by `config.algo`).
+"""
 
 from __future__ import annotations
 
@@ -12,8 +16,11 @@ def make_algorithm(config: Config, env: MultiAgentEnv) -> Algorithm:
 
     builders = {
         "cpig": lambda: make_cpig(config, env),
+        "cpig_wo_cp": lambda: make_cpig(config, env, name="cpig_wo_cp"),  # deterministic MLP policy
         "cpig_wo_ig": lambda: make_cpig(config, env, use_intention=False, name="cpig_wo_ig"),
         "cpig_wo_sr": lambda: make_cpig(config, env, use_reference=False, name="cpig_wo_sr"),
+        "cpig_dm": lambda: make_cpig(config, env, name="cpig_dm"),  # DDPM policy
+        "cpig_dpm": lambda: make_cpig(config, env, name="cpig_dpm"),  # DDPM model, DPM-Solver sampling
     }
     if config.algo not in builders:
         raise ValueError(f"algo={config.algo!r} is not implemented yet; available: {', '.join(builders)}")
