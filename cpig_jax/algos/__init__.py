@@ -1,7 +1,7 @@
 """Algorithms behind the `Algorithm` interface; `make_algorithm(config, env)` picks by `config.algo`.
 
 CPIG and its variants share one learner (`cpig.py`) and differ in static switches and the policy class
-(`cpig_jax.policies.make_policy` picks it by `config.algo`).
+(`cpig_jax.policies.make_policy` picks it by `config.algo`); the baselines have their own learners.
 """
 
 from __future__ import annotations
@@ -13,6 +13,9 @@ from envs.core import MultiAgentEnv
 
 def make_algorithm(config: Config, env: MultiAgentEnv) -> Algorithm:
     from cpig_jax.algos.cpig import make_cpig
+    from cpig_jax.algos.hasac import make_hasac
+    from cpig_jax.algos.hatd3 import make_hatd3
+    from cpig_jax.algos.mappo import make_mappo
 
     builders = {
         "cpig": lambda: make_cpig(config, env),
@@ -21,6 +24,9 @@ def make_algorithm(config: Config, env: MultiAgentEnv) -> Algorithm:
         "cpig_wo_sr": lambda: make_cpig(config, env, use_reference=False, name="cpig_wo_sr"),
         "cpig_dm": lambda: make_cpig(config, env, name="cpig_dm"),  # DDPM policy
         "cpig_dpm": lambda: make_cpig(config, env, name="cpig_dpm"),  # DDPM model, DPM-Solver sampling
+        "hatd3": lambda: make_hatd3(config, env),
+        "hasac": lambda: make_hasac(config, env),
+        "mappo": lambda: make_mappo(config, env),
     }
     if config.algo not in builders:
         raise ValueError(f"algo={config.algo!r} is not implemented yet; available: {', '.join(builders)}")

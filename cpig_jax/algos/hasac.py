@@ -1,0 +1,221 @@
+"""HASAC (HARL; Liu et al., "Maximum Entropy Heterogeneous-Agent RL", ICLR 2024), centralised twin critic.
+
+One `update`: the soft twin critics regress onto r + gamma (1 - terminal) (min_j Q_target_j(s', a') -
+alpha_c sum_i log pi_i(a'_i | o'_i)), a' from the current policies; the agents' squashed-Gaussian policies
+are updated one after another in a fresh random order (`sequential.py`), each maximising
+min_j Q_j(s, a) - alpha_i log pi_i at the joint action where the agents updated before it already act with
+their new policies; each agent's temperature alpha_i is tuned towards the target entropy -|A_i| right after
+its policy step, and the critic's joint temperature alpha_c towards -sum_i |A_i| (HARL's two kinds of
+alpha); then the target critics move by polyak averaging.
+Choices (README_ALGOS.md): 1-step TD targets (HARL: n-step 10), alpha initialised to `hasac_alpha_init`
+(SPEC: 0.2; HARL's code starts log alpha at 0 when auto-tuning), no feature normalisation, no gradient
+clipping, the last observation of the history as input.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from cpig_jax import losses
+from cpig_jax.algos.base import Algorithm, adam
+from cpig_jax.algos.sequential import random_order, sequential_update
+from cpig_jax.buffer import Batch
+from cpig_jax.config import Config, HParams
+from cpig_jax.critics import TwinCritic
+from cpig_jax.nn import MLP
+from cpig_jax.policies import tree_ema
+from envs.core import MultiAgentEnv
+
+METRICS = ("critic_loss", "actor_loss", "q_mean", "entropy", "alpha", "critic_alpha")
+NO_CLIP = math.inf  # HARL's off-policy learners do not clip gradients
+LOG_2 = math.log(2.0)
+
+
+@struct.dataclass
+class HASACLearner:
+    actor: dict  # per-agent squashed-Gaussian policies, stacked on the agent axis
+    critic: dict  # twin soft critics, stacked on a leading axis of 2
+    critic_target: dict
+    log_alpha: jax.Array  # [n_agents] per-agent temperatures (log)
+    critic_log_alpha: jax.Array  # [] the critic's joint temperature (log)
+    actor_opt: tuple
+    critic_opt: tuple
+    alpha_opt: tuple  # per-agent Adam states of log_alpha, stacked on the agent axis
+    critic_alpha_opt: tuple
+
+
+def squashed_gaussian_log_prob(pre_tanh: jax.Array, mean: jax.Array, log_std: jax.Array, mask: jax.Array):
+    """log pi(a) of a = tanh(u), u ~ N(mean, exp(log_std)^2), summed over the action entries where mask = 1.
+
+    Change of variables (SAC, Haarnoja et al. 2018 eq. 21): log pi(a) = log N(u) - sum log(1 - tanh(u)^2),
+    with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) for numerical stability (no log of ~0).
+    """
+    z = (pre_tanh - mean) * jnp.exp(-log_std)
+    gaussian = -0.5 * z**2 - log_std - 0.5 * math.log(2.0 * math.pi)
+    jacobian = 2.0 * (LOG_2 - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
+    return jnp.sum(mask * (gaussian - jacobian), axis=-1)
+
+
+def squashed_gaussian_sample(mean: jax.Array, log_std: jax.Array, noise: jax.Array, mask: jax.Array):
+    """Reparameterised sample a = tanh(mean + std z) and its log-prob (masked action entries are 0)."""
+    pre_tanh = mean + jnp.exp(log_std) * noise
+    return jnp.tanh(pre_tanh) * mask, squashed_gaussian_log_prob(pre_tanh, mean, log_std, mask)
+
+
+def soft_td_target(
+    reward: jax.Array, terminal: jax.Array, next_q: jax.Array, next_log_prob: jax.Array, alpha: jax.Array,
+    gamma: jax.Array,
+) -> jax.Array:  # fmt: skip
+    """Soft clipped double-Q target (SAC eq. 3 / HARL soft twin critic):
+    y = r + gamma (1 - terminal) (min_j Q_target_j(s', a') - alpha sum_i log pi_i(a'_i | o'_i)).
+    `next_q`: [2, B]; `next_log_prob`: [B], the joint log-prob (sum over agents)."""
+    soft_value = jnp.min(next_q, axis=0) - alpha * next_log_prob
+    return reward + gamma * (1.0 - terminal.astype(reward.dtype)) * soft_value
+
+
+def soft_actor_loss(q: jax.Array, log_prob: jax.Array, alpha: jax.Array) -> jax.Array:
+    """HASAC's per-agent policy objective (SAC eq. 7 at the sequential joint action):
+    E[alpha_i log pi_i(a_i | o_i) - min_j Q_j(s, a)], alpha held fixed."""
+    return jnp.mean(jax.lax.stop_gradient(alpha) * log_prob - q)
+
+
+def temperature_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: float) -> jax.Array:
+    """SAC's automatic temperature loss (Haarnoja et al. 2018b eq. 18, HARL's form on log alpha):
+    -E[log_alpha * (log pi(a) + target_entropy)], the log-probs held fixed. Its gradient pushes alpha up
+    when the entropy -E[log pi] is below the target and down when it is above."""
+    return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
+
+
+def make_gaussian_actor(hidden: tuple[int, ...], act_dim: int, log_std_min: float, log_std_max: float):
+    """HARL's squashed Gaussian policy: an MLP (ReLU) giving mean and log-std (clipped). -> (init, apply)."""
+    net = MLP(hidden=tuple(hidden), out_dim=2 * act_dim, activation="relu")
+
+    def apply(params, obs):
+        mean, log_std = jnp.split(net.apply(params, obs), 2, axis=-1)
+        return mean, jnp.clip(log_std, log_std_min, log_std_max)
+
+    return net.init, apply
+
+
+def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
+    n_agents, obs_dim, act_dim = env.n_agents, env.obs_dim, env.act_dim
+    action_mask = jnp.asarray(env.action_mask)
+    target_entropy = -jnp.asarray(env.act_sizes, jnp.float32)  # -|A_i|: the agent's TRUE action size
+    joint_target_entropy = -float(sum(env.act_sizes))
+    actor_init, gaussian = make_gaussian_actor(
+        config.harl_hidden, act_dim, config.hasac_log_std_min, config.hasac_log_std_max
+    )
+    critic = TwinCritic(MLP(hidden=tuple(config.harl_hidden), out_dim=1, activation="relu"))
+    alpha_tx = optax.adam(config.hasac_alpha_lr)
+
+    def sample(params, obs, mask, key):
+        mean, log_std = gaussian(params, obs)
+        return squashed_gaussian_sample(mean, log_std, jax.random.normal(key, mean.shape), mask)
+
+    def sample_all(actor, obs, key):
+        """Every agent's (action [n_agents, ..., A], log-prob [n_agents, ...]) at obs [n_agents, ..., o]."""
+        return jax.vmap(sample)(actor, obs, action_mask, jax.random.split(key, n_agents))
+
+    def init(key: jax.Array, hp: HParams) -> HASACLearner:
+        actor_key, critic_key = jax.random.split(key)
+        actor = jax.vmap(lambda k: actor_init(k, jnp.zeros((1, obs_dim))))(
+            jax.random.split(actor_key, n_agents)
+        )
+        critic_params = critic.init(
+            critic_key, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n_agents, act_dim))
+        )
+        log_alpha = jnp.full((n_agents,), math.log(config.hasac_alpha_init), jnp.float32)
+        critic_log_alpha = jnp.asarray(math.log(config.hasac_alpha_init), jnp.float32)
+        return HASACLearner(
+            actor=actor,
+            critic=critic_params,
+            critic_target=critic_params,
+            log_alpha=log_alpha,
+            critic_log_alpha=critic_log_alpha,
+            actor_opt=jax.vmap(adam(hp.actor_lr, NO_CLIP).init)(actor),
+            critic_opt=adam(hp.critic_lr, NO_CLIP).init(critic_params),
+            alpha_opt=jax.vmap(alpha_tx.init)(log_alpha),
+            critic_alpha_opt=alpha_tx.init(critic_log_alpha),
+        )
+
+    def act(
+        learner: HASACLearner, obs_history: jax.Array, key: jax.Array, hp: HParams, explore: bool
+    ) -> jax.Array:
+        obs = obs_history[:, -1]
+        if explore:
+            return sample_all(learner.actor, obs, key)[0]
+        mean, _ = jax.vmap(gaussian)(learner.actor, obs)
+        return jnp.tanh(mean) * action_mask  # deterministic evaluation: the mode's squashed mean
+
+    def update_critic(learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams):
+        next_actions, next_log_prob = sample_all(learner.actor, jnp.swapaxes(batch.next_obs, 0, 1), key)
+        next_q = critic.apply(
+            learner.critic_target, batch.next_global_state, jnp.swapaxes(next_actions, 0, 1)
+        )
+        alpha_c = jnp.exp(learner.critic_log_alpha)
+        target = soft_td_target(
+            batch.reward, batch.terminal, next_q, jnp.sum(next_log_prob, 0), alpha_c, hp.gamma
+        )
+        loss_fn = lambda p: losses.critic_loss(critic.apply(p, batch.global_state, batch.actions), target)
+        loss, grads = jax.value_and_grad(loss_fn)(learner.critic)
+        updates, opt = adam(hp.critic_lr, NO_CLIP).update(grads, learner.critic_opt, learner.critic)
+        return learner.replace(critic=jax.tree.map(jnp.add, learner.critic, updates), critic_opt=opt), loss
+
+    def update_actors(learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams):
+        """HARL's sequential soft policy updates, each followed by that agent's temperature step."""
+        obs = jnp.swapaxes(batch.obs, 0, 1)  # [n_agents, B, obs_dim]
+        tx = adam(hp.actor_lr, NO_CLIP)
+        init_key, order_key, step_key = jax.random.split(key, 3)
+        joint = jnp.swapaxes(sample_all(learner.actor, obs, init_key)[0], 0, 1)  # [B, n_agents, A]
+
+        def agent_step(i, agent_state, joint_actions, k):
+            params, opt, log_alpha, alpha_opt = agent_state
+            loss_key, resample_key = jax.random.split(k)
+
+            def loss_fn(p):
+                own, log_prob = sample(p, obs[i], action_mask[i], loss_key)
+                q = critic.apply(learner.critic, batch.global_state, joint_actions.at[:, i].set(own))
+                return soft_actor_loss(jnp.min(q, axis=0), log_prob, jnp.exp(log_alpha)), (log_prob, q)
+
+            (loss, (log_prob, q)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+            updates, opt = tx.update(grads, opt, params)
+            params = jax.tree.map(jnp.add, params, updates)
+            alpha_grad = jax.grad(temperature_loss)(log_alpha, log_prob, target_entropy[i])
+            alpha_update, alpha_opt = alpha_tx.update(alpha_grad, alpha_opt, log_alpha)
+            new_action, _ = sample(params, obs[i], action_mask[i], resample_key)
+            metrics = {"actor_loss": loss, "q_mean": jnp.mean(q), "log_prob": log_prob}
+            return (params, opt, log_alpha + alpha_update, alpha_opt), new_action, metrics
+
+        order = random_order(order_key, n_agents, config.harl_fixed_order)
+        states = (learner.actor, learner.actor_opt, learner.log_alpha, learner.alpha_opt)
+        states, _, metrics = sequential_update(
+            order, states, joint, agent_step, jax.random.split(step_key, n_agents)
+        )
+        actor, actor_opt, log_alpha, alpha_opt = states
+        # The critic's joint temperature, from the log-probs each agent had at its own step (as HARL).
+        joint_log_prob = jnp.sum(metrics["log_prob"], axis=0)
+        c_grad = jax.grad(temperature_loss)(learner.critic_log_alpha, joint_log_prob, joint_target_entropy)
+        c_update, c_opt = alpha_tx.update(c_grad, learner.critic_alpha_opt, learner.critic_log_alpha)
+        learner = learner.replace(
+            actor=actor, actor_opt=actor_opt, log_alpha=log_alpha, alpha_opt=alpha_opt,
+            critic_log_alpha=learner.critic_log_alpha + c_update, critic_alpha_opt=c_opt,
+        )  # fmt: skip
+        entropy = -jnp.mean(metrics["log_prob"])
+        return learner, {"actor_loss": jnp.mean(metrics["actor_loss"]), "q_mean": jnp.mean(metrics["q_mean"]),
+                         "entropy": entropy}  # fmt: skip
+
+    def update(learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams):
+        critic_key, actor_key = jax.random.split(key)
+        learner, critic_loss = update_critic(learner, batch, critic_key, hp)
+        learner, metrics = update_actors(learner, batch, actor_key, hp)
+        learner = learner.replace(critic_target=tree_ema(learner.critic_target, learner.critic, 1.0 - hp.tau))
+        metrics.update(critic_loss=critic_loss, alpha=jnp.mean(jnp.exp(learner.log_alpha)),
+                       critic_alpha=jnp.exp(learner.critic_log_alpha))  # fmt: skip
+        return learner, metrics
+
+    return Algorithm(name="hasac", init=init, act=act, update=update, metric_names=METRICS)

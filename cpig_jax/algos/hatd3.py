@@ -1,0 +1,171 @@
+"""HATD3 (HARL; Zhong et al., JMLR 2024): heterogeneous-agent TD3 with a centralised twin critic.
+
+One `update`: the twin critics regress onto the clipped double-Q target with target policy smoothing
+(TD3, Fujimoto et al. 2018); every `hatd3_policy_delay`-th update, the agents' deterministic actors are
+updated one after another in a fresh random order (`sequential.py`), each maximising Q1 at the joint
+action where the agents updated before it already use their new policies; then the target actors and
+critics move by polyak averaging (HARL updates the targets only on actor steps, as TD3 does).
+Choices (documented in README_ALGOS.md): 1-step TD targets (HARL uses n-step 5-10 on MAMuJoCo), no input
+feature normalisation, no gradient clipping (HARL clips none off-policy), the last observation of the
+history as input.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cpig_jax import losses
+from cpig_jax.algos.base import Algorithm, adam
+from cpig_jax.algos.sequential import random_order, sequential_update
+from cpig_jax.buffer import Batch
+from cpig_jax.config import Config, HParams
+from cpig_jax.critics import TwinCritic
+from cpig_jax.nn import MLP
+from cpig_jax.policies import tree_ema
+from envs.core import MultiAgentEnv
+
+METRICS = ("critic_loss", "actor_loss", "q_mean", "actor_updated")
+NO_CLIP = math.inf  # HARL's off-policy learners do not clip gradients
+
+
+@struct.dataclass
+class HATD3Learner:
+    actor: dict  # per-agent deterministic actors, stacked on the agent axis
+    actor_target: dict
+    critic: dict  # twin critics, stacked on a leading axis of 2
+    critic_target: dict
+    actor_opt: tuple  # per-agent Adam states, stacked on the agent axis
+    critic_opt: tuple
+    step: jax.Array  # [] int32: critic updates so far; actors update when it is a multiple of the delay
+
+
+def smoothed_target_actions(
+    target_actions: jax.Array, noise: jax.Array, policy_noise: float, noise_clip: float
+) -> jax.Array:
+    """TD3's target policy smoothing (Fujimoto et al. 2018 eq. 15; HARL `get_target_actions`):
+    a' = clip(mu'(o') + clip(policy_noise * z, -noise_clip, noise_clip), -1, 1), z ~ N(0, I) = `noise`."""
+    smoothing = jnp.clip(policy_noise * noise, -noise_clip, noise_clip)
+    return jnp.clip(target_actions + smoothing, -1.0, 1.0)
+
+
+def actor_update_due(step: jax.Array, policy_delay: int) -> jax.Array:
+    """TD3's delayed policy update: after the critic update number `step` (1-based), update the actors iff
+    step is a multiple of the delay (HARL: total_it % policy_freq == 0)."""
+    return step % policy_delay == 0
+
+
+def deterministic_actor_loss(q1: jax.Array) -> jax.Array:
+    """DDPG/TD3 actor objective for one agent, -E[Q1(s, u)] at the sequential joint action (HARL HATD3)."""
+    return -jnp.mean(q1)
+
+
+def make_tanh_actor(hidden: tuple[int, ...], act_dim: int):
+    """HARL's deterministic policy: an MLP (ReLU) with a tanh output, actions in [-1, 1]. -> (init, apply)."""
+    net = MLP(hidden=tuple(hidden), out_dim=act_dim, activation="relu")
+    return net.init, lambda params, obs: jnp.tanh(net.apply(params, obs))
+
+
+def make_hatd3(config: Config, env: MultiAgentEnv) -> Algorithm:
+    n_agents, obs_dim, act_dim = env.n_agents, env.obs_dim, env.act_dim
+    action_mask = jnp.asarray(env.action_mask)
+    actor_init, policy = make_tanh_actor(config.harl_hidden, act_dim)
+    critic = TwinCritic(MLP(hidden=tuple(config.harl_hidden), out_dim=1, activation="relu"))
+    all_policies = jax.vmap(policy)  # stacked params, [n_agents, ..., obs_dim] -> [n_agents, ..., act_dim]
+
+    def init(key: jax.Array, hp: HParams) -> HATD3Learner:
+        actor_key, critic_key = jax.random.split(key)
+        actor = jax.vmap(lambda k: actor_init(k, jnp.zeros((1, obs_dim))))(
+            jax.random.split(actor_key, n_agents)
+        )
+        critic_params = critic.init(
+            critic_key, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n_agents, act_dim))
+        )
+        return HATD3Learner(
+            actor=actor,
+            actor_target=actor,
+            critic=critic_params,
+            critic_target=critic_params,
+            actor_opt=jax.vmap(adam(hp.actor_lr, NO_CLIP).init)(actor),
+            critic_opt=adam(hp.critic_lr, NO_CLIP).init(critic_params),
+            step=jnp.zeros((), jnp.int32),
+        )
+
+    def act(
+        learner: HATD3Learner, obs_history: jax.Array, key: jax.Array, hp: HParams, explore: bool
+    ) -> jax.Array:
+        actions = all_policies(learner.actor, obs_history[:, -1])
+        if explore:  # HARL: Gaussian exploration noise (std 0.1) on the deterministic action
+            actions = actions + hp.exploration_noise * jax.random.normal(key, actions.shape)
+        return jnp.clip(actions, -1.0, 1.0) * action_mask
+
+    def update_critic(learner: HATD3Learner, batch: Batch, key: jax.Array, hp: HParams):
+        next_obs = jnp.swapaxes(batch.next_obs, 0, 1)  # [n_agents, B, obs_dim]
+        next_actions = all_policies(learner.actor_target, next_obs)
+        noise = jax.random.normal(key, next_actions.shape)
+        next_actions = smoothed_target_actions(
+            next_actions, noise, config.hatd3_policy_noise, config.hatd3_noise_clip
+        )
+        next_actions = jnp.swapaxes(next_actions * action_mask[:, None], 0, 1)
+        next_q = critic.apply(learner.critic_target, batch.next_global_state, next_actions)
+        target = losses.td_target(batch.reward, batch.terminal, next_q, hp.gamma)
+        loss_fn = lambda p: losses.critic_loss(critic.apply(p, batch.global_state, batch.actions), target)
+        loss, grads = jax.value_and_grad(loss_fn)(learner.critic)
+        updates, opt = adam(hp.critic_lr, NO_CLIP).update(grads, learner.critic_opt, learner.critic)
+        params = jax.tree.map(jnp.add, learner.critic, updates)
+        return learner.replace(critic=params, critic_opt=opt, step=learner.step + 1), loss
+
+    def update_actors(learner: HATD3Learner, batch: Batch, joint: jax.Array, key: jax.Array, hp: HParams):
+        """HARL's sequential actor update, then polyak updates of the target actors and critics."""
+        obs = jnp.swapaxes(batch.obs, 0, 1)  # [n_agents, B, obs_dim]
+        tx = adam(hp.actor_lr, NO_CLIP)
+
+        def agent_step(i, agent_state, joint_actions, _key):
+            params, opt = agent_state
+
+            def loss_fn(p):
+                own = policy(p, obs[i]) * action_mask[i]
+                q = critic.apply(learner.critic, batch.global_state, joint_actions.at[:, i].set(own))
+                return deterministic_actor_loss(q[0])
+
+            grads = jax.grad(loss_fn)(params)
+            updates, opt = tx.update(grads, opt, params)
+            params = jax.tree.map(jnp.add, params, updates)
+            return (params, opt), policy(params, obs[i]) * action_mask[i], {}
+
+        order_key, step_key = jax.random.split(key)
+        order = random_order(order_key, n_agents, config.harl_fixed_order)
+        (actor, actor_opt), _, _ = sequential_update(
+            order, (learner.actor, learner.actor_opt), joint, agent_step, jax.random.split(step_key, n_agents)
+        )
+        return learner.replace(
+            actor=actor,
+            actor_opt=actor_opt,
+            actor_target=tree_ema(learner.actor_target, actor, 1.0 - hp.tau),
+            critic_target=tree_ema(learner.critic_target, learner.critic, 1.0 - hp.tau),
+        )
+
+    def update(learner: HATD3Learner, batch: Batch, key: jax.Array, hp: HParams):
+        noise_key, actor_key = jax.random.split(key)
+        learner, critic_loss = update_critic(learner, batch, noise_key, hp)
+        obs = jnp.swapaxes(batch.obs, 0, 1)
+        joint = jnp.swapaxes(
+            all_policies(learner.actor, obs) * action_mask[:, None], 0, 1
+        )  # [B, n_agents, A]
+        q_policy = critic.apply(learner.critic, batch.global_state, joint)[0]
+        due = actor_update_due(learner.step, config.hatd3_policy_delay)
+        learner = jax.lax.cond(
+            due, lambda lr: update_actors(lr, batch, joint, actor_key, hp), lambda lr: lr, learner
+        )
+        metrics = {
+            "critic_loss": critic_loss,
+            "actor_loss": deterministic_actor_loss(q_policy),  # at the current policies, before this update
+            "q_mean": jnp.mean(q_policy),
+            "actor_updated": due.astype(jnp.float32),
+        }
+        return learner, metrics
+
+    return Algorithm(name="hatd3", init=init, act=act, update=update, metric_names=METRICS)

@@ -1,0 +1,298 @@
+"""MAPPO (Yu et al., "The Surprising Effectiveness of PPO in Cooperative Multi-Agent Games", NeurIPS 2022).
+
+On-policy: the trainer collects `mappo_rollout_length` steps of every env with the Gaussian policies (one
+per agent, separate parameters), then `update_rollout` computes GAE advantages from a centralised value
+function V(s) on the global state, and runs `mappo_epochs` epochs of `mappo_minibatches` minibatches of
+the clipped surrogate (per agent) and the clipped Huber value loss on normalised targets (MAPPO's
+ValueNorm: running mean / std of the returns, debiased). Advantages are normalised per rollout.
+Choices (README_ALGOS.md): HARL's state-independent std = 0.5 sigmoid(w) (0.25 at start); actions are
+sampled unclipped and the env clips them (MAPPO/HARL practice); no feature normalisation; the value
+normaliser is updated once per rollout (MAPPO updates it per minibatch on the same returns).
+"""
+
+from __future__ import annotations
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cpig_jax.algos.base import Algorithm, Trajectory, adam
+from cpig_jax.config import Config, HParams
+from envs.core import MultiAgentEnv
+
+METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "policy_std", "value_mean")
+STD_SCALE = 0.5  # HARL's std_y_coef: std = STD_SCALE * sigmoid(w), at most 0.5 in the [-1, 1] action box
+VALUE_NORM_BETA = 0.99999  # MAPPO ValueNorm's EMA rate (with debiasing, close to a running average)
+VALUE_NORM_MIN_VAR = 1e-2  # MAPPO ValueNorm's variance floor
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+@struct.dataclass
+class ValueNormState:
+    """MAPPO's ValueNorm: EMA of the first two moments of the returns, debiased as in Adam."""
+
+    mean: jax.Array  # []
+    mean_sq: jax.Array  # []
+    debias: jax.Array  # [] sum of the EMA weights so far
+
+
+@struct.dataclass
+class MAPPOLearner:
+    actor: dict  # per-agent Gaussian policies, stacked on the agent axis
+    critic: dict  # centralised V(s)
+    actor_opt: tuple
+    critic_opt: tuple
+    value_norm: ValueNormState
+
+
+def init_value_norm() -> ValueNormState:
+    zero = jnp.zeros((), jnp.float32)
+    return ValueNormState(zero, zero, zero)
+
+
+def value_norm_update(
+    state: ValueNormState, values: jax.Array, beta: float = VALUE_NORM_BETA
+) -> ValueNormState:
+    """One EMA step with the batch mean of `values` and of their squares (MAPPO ValueNorm.update)."""
+    return ValueNormState(
+        mean=beta * state.mean + (1.0 - beta) * jnp.mean(values),
+        mean_sq=beta * state.mean_sq + (1.0 - beta) * jnp.mean(values**2),
+        debias=beta * state.debias + (1.0 - beta),
+    )
+
+
+def value_norm_stats(state: ValueNormState) -> tuple[jax.Array, jax.Array]:
+    """Debiased (mean, std); std floored at sqrt(VALUE_NORM_MIN_VAR)."""
+    d = jnp.maximum(state.debias, 1e-5)
+    mean, mean_sq = state.mean / d, state.mean_sq / d
+    return mean, jnp.sqrt(jnp.maximum(mean_sq - mean**2, VALUE_NORM_MIN_VAR))
+
+
+def gae_advantages(
+    reward: jax.Array, value: jax.Array, next_value: jax.Array, terminal: jax.Array, done: jax.Array,
+    gamma: jax.Array, lam: float,
+) -> jax.Array:  # fmt: skip
+    """Generalised advantage estimation (Schulman et al. 2016 eq. 16), time-major [T, ...]:
+
+    delta_t = r_t + gamma (1 - terminal_t) V(s'_t) - V(s_t),  A_t = delta_t + gamma lam (1 - done_t) A_{t+1},
+    with s'_t the state the step reached (before auto-reset), so a time-limit truncation bootstraps from
+    V(s'_t) while the recursion stops at every episode end; A after the last step is 0.
+    """
+    delta = reward + gamma * (1.0 - terminal.astype(reward.dtype)) * next_value - value
+    keep = gamma * lam * (1.0 - done.astype(reward.dtype))
+
+    def backwards(later, inputs):
+        d, k = inputs
+        adv = d + k * later
+        return adv, adv
+
+    _, advantages = jax.lax.scan(backwards, jnp.zeros_like(delta[0]), (delta, keep), reverse=True)
+    return advantages
+
+
+def ppo_clipped_objective(ratio: jax.Array, advantage: jax.Array, clip: float) -> jax.Array:
+    """PPO's clipped surrogate (Schulman et al. 2017 eq. 7), to be maximised:
+    E[min(r A, clip(r, 1 - eps, 1 + eps) A)]."""
+    return jnp.mean(jnp.minimum(ratio * advantage, jnp.clip(ratio, 1.0 - clip, 1.0 + clip) * advantage))
+
+
+def huber(error: jax.Array, delta: float) -> jax.Array:
+    """Huber loss: e^2 / 2 for |e| <= delta, delta (|e| - delta / 2) beyond (MAPPO's huber_loss)."""
+    abs_e = jnp.abs(error)
+    return jnp.where(abs_e <= delta, 0.5 * error**2, delta * (abs_e - 0.5 * delta))
+
+
+def clipped_value_loss(
+    values: jax.Array, old_values: jax.Array, targets: jax.Array, clip: float, delta: float
+) -> jax.Array:
+    """MAPPO's clipped value loss (Yu et al. 2022, §value clipping): with V_clip = V_old + clip(V - V_old,
+    -eps, eps), E[max(huber(y - V), huber(y - V_clip))], all in normalised value units."""
+    clipped = old_values + jnp.clip(values - old_values, -clip, clip)
+    return jnp.mean(jnp.maximum(huber(targets - values, delta), huber(targets - clipped, delta)))
+
+
+def gaussian_log_prob(actions: jax.Array, mean: jax.Array, std: jax.Array, mask: jax.Array) -> jax.Array:
+    """log N(actions; mean, diag std^2), summed over the action entries where mask = 1."""
+    z = (actions - mean) / std
+    return jnp.sum(mask * (-0.5 * z**2 - jnp.log(std) - 0.5 * LOG_2PI), axis=-1)
+
+
+def gaussian_entropy(std: jax.Array, mask: jax.Array) -> jax.Array:
+    """Entropy of the diagonal Gaussian over the entries where mask = 1: sum (1/2 + log(2 pi)/2 + log std)."""
+    return jnp.sum(mask * (0.5 + 0.5 * LOG_2PI + jnp.log(std)), axis=-1)
+
+
+class GaussianActor(nn.Module):
+    """MAPPO's actor: ReLU MLP -> mean (orthogonal init, gain 0.01), state-independent std (HARL form)."""
+
+    hidden: tuple[int, ...]
+    act_dim: int
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)))(x))
+        mean = nn.Dense(self.act_dim, kernel_init=nn.initializers.orthogonal(0.01))(x)
+        std_logit = self.param("std_logit", nn.initializers.zeros, (self.act_dim,))
+        return mean, jnp.broadcast_to(STD_SCALE * jax.nn.sigmoid(std_logit), mean.shape)
+
+
+class ValueNet(nn.Module):
+    """MAPPO's centralised critic V(s): ReLU MLP on the global state, linear output (orthogonal, gain 1)."""
+
+    hidden: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, state):
+        x = state
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)))(x))
+        return nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(x)[..., 0]
+
+
+@struct.dataclass
+class Samples:
+    """A rollout flattened to N = T x n_envs samples, with what the PPO losses need."""
+
+    obs: jax.Array  # [N, n_agents, obs_dim]
+    global_state: jax.Array  # [N, state_dim]
+    actions: jax.Array  # [N, n_agents, act_dim]
+    old_log_prob: jax.Array  # [N, n_agents]
+    advantage: jax.Array  # [N], normalised
+    old_value: jax.Array  # [N], critic output at collection (normalised units)
+    target: jax.Array  # [N], return target (normalised units)
+
+
+def make_mappo(config: Config, env: MultiAgentEnv) -> Algorithm:
+    n_agents, obs_dim, act_dim = env.n_agents, env.obs_dim, env.act_dim
+    action_mask = jnp.asarray(env.action_mask)
+    actor_net = GaussianActor(hidden=tuple(config.mappo_hidden), act_dim=act_dim)
+    critic_net = ValueNet(hidden=tuple(config.mappo_hidden))
+    policies = jax.vmap(actor_net.apply)  # stacked params, [n_agents, ..., obs_dim] -> (mean, std)
+    n_samples = config.n_envs * config.mappo_rollout_length
+    batch = n_samples // config.mappo_minibatches
+
+    def init(key: jax.Array, hp: HParams) -> MAPPOLearner:
+        actor_key, critic_key = jax.random.split(key)
+        actor = jax.vmap(lambda k: actor_net.init(k, jnp.zeros((1, obs_dim))))(
+            jax.random.split(actor_key, n_agents)
+        )
+        critic = critic_net.init(critic_key, jnp.zeros((1, env.state_dim)))
+        return MAPPOLearner(
+            actor=actor,
+            critic=critic,
+            actor_opt=jax.vmap(adam(hp.actor_lr, config.mappo_grad_clip).init)(actor),
+            critic_opt=adam(hp.critic_lr, config.mappo_grad_clip).init(critic),
+            value_norm=init_value_norm(),
+        )
+
+    def act(
+        learner: MAPPOLearner, obs_history: jax.Array, key: jax.Array, hp: HParams, explore: bool
+    ) -> jax.Array:
+        mean, std = policies(learner.actor, obs_history[:, -1])
+        if explore:  # unclipped sample: its log-prob is exact; the env clips to [-1, 1]
+            return (mean + std * jax.random.normal(key, mean.shape)) * action_mask
+        return jnp.clip(mean, -1.0, 1.0) * action_mask
+
+    def denormalize(learner: MAPPOLearner, values: jax.Array) -> jax.Array:
+        if not config.mappo_value_norm:
+            return values
+        mean, std = value_norm_stats(learner.value_norm)
+        return values * std + mean
+
+    def log_probs(actor, obs, actions):
+        """[N, n_agents] log-probs of `actions` [N, n_agents, A] at obs [N, n_agents, obs_dim]."""
+        mean, std = policies(actor, jnp.swapaxes(obs, 0, 1))
+        return jnp.swapaxes(
+            gaussian_log_prob(jnp.swapaxes(actions, 0, 1), mean, std, action_mask[:, None]), 0, 1
+        )
+
+    def prepare(learner: MAPPOLearner, traj: Trajectory, hp: HParams) -> tuple[MAPPOLearner, Samples]:
+        """GAE on the rollout (values denormalised), ValueNorm update, normalised targets and advantages."""
+        old_value = critic_net.apply(learner.critic, traj.global_state)  # [T, E]
+        next_value = denormalize(learner, critic_net.apply(learner.critic, traj.next_global_state))
+        done = jnp.logical_or(traj.terminal, traj.truncated)
+        advantage = gae_advantages(
+            traj.reward, denormalize(learner, old_value), next_value, traj.terminal, done, hp.gamma,
+            config.mappo_gae_lambda,
+        )  # fmt: skip
+        returns = advantage + denormalize(learner, old_value)
+        if config.mappo_value_norm:
+            learner = learner.replace(value_norm=value_norm_update(learner.value_norm, returns))
+            mean, std = value_norm_stats(learner.value_norm)
+            target = (returns - mean) / std
+        else:
+            target = returns
+        flat = lambda x: x.reshape((n_samples,) + x.shape[2:])
+        obs, actions = flat(traj.obs_history[..., -1, :]), flat(traj.actions)
+        advantage = flat(advantage)
+        advantage = (advantage - jnp.mean(advantage)) / (jnp.std(advantage) + 1e-5)
+        samples = Samples(
+            obs=obs, global_state=flat(traj.global_state), actions=actions,
+            old_log_prob=log_probs(learner.actor, obs, actions), advantage=advantage,
+            old_value=flat(old_value), target=flat(target),
+        )  # fmt: skip
+        return learner, samples
+
+    def minibatch_update(learner: MAPPOLearner, mb: Samples, hp: HParams):
+        def actor_loss_fn(actor):
+            mean, std = policies(actor, jnp.swapaxes(mb.obs, 0, 1))  # [n_agents, B, A]
+            log_prob = gaussian_log_prob(jnp.swapaxes(mb.actions, 0, 1), mean, std, action_mask[:, None])
+            log_ratio = log_prob - mb.old_log_prob.T
+            ratio = jnp.exp(log_ratio)
+            objective = jax.vmap(ppo_clipped_objective, in_axes=(0, None, None))(
+                ratio, mb.advantage, config.mappo_clip
+            )
+            entropy = jnp.mean(gaussian_entropy(std, action_mask[:, None]), axis=-1)  # [n_agents]
+            loss = jnp.sum(-objective - config.mappo_entropy_coef * entropy)
+            stats = {
+                "policy_loss": -jnp.mean(objective),
+                "entropy": jnp.mean(entropy),
+                "approx_kl": jnp.mean((ratio - 1.0) - log_ratio),  # Schulman's k3 estimator, >= 0
+                "clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > config.mappo_clip).astype(jnp.float32)),
+                "policy_std": jnp.mean(std),
+            }
+            return loss, stats
+
+        def value_loss_fn(critic):
+            values = critic_net.apply(critic, mb.global_state)
+            loss = clipped_value_loss(
+                values, mb.old_value, mb.target, config.mappo_value_clip, config.mappo_huber_delta
+            )
+            return loss, jnp.mean(values)
+
+        actor_grads, stats = jax.grad(actor_loss_fn, has_aux=True)(learner.actor)
+        tx = adam(hp.actor_lr, config.mappo_grad_clip)
+        updates, actor_opt = jax.vmap(tx.update)(actor_grads, learner.actor_opt, learner.actor)
+        actor = jax.tree.map(jnp.add, learner.actor, updates)
+        (value_loss, value_mean), critic_grads = jax.value_and_grad(value_loss_fn, has_aux=True)(
+            learner.critic
+        )
+        ctx = adam(hp.critic_lr, config.mappo_grad_clip)
+        updates, critic_opt = ctx.update(critic_grads, learner.critic_opt, learner.critic)
+        critic = jax.tree.map(jnp.add, learner.critic, updates)
+        learner = learner.replace(actor=actor, actor_opt=actor_opt, critic=critic, critic_opt=critic_opt)
+        return learner, {**stats, "value_loss": value_loss, "value_mean": value_mean}
+
+    def update_rollout(learner: MAPPOLearner, traj: Trajectory, key: jax.Array, hp: HParams):
+        learner, samples = prepare(learner, traj, hp)
+
+        def epoch(learner, k):
+            order = jax.random.permutation(k, n_samples).reshape(config.mappo_minibatches, batch)
+            minibatches = jax.tree.map(lambda x: x[order], samples)  # leading [n_minibatches, batch]
+            return jax.lax.scan(lambda lr, mb: minibatch_update(lr, mb, hp), learner, minibatches)
+
+        learner, metrics = jax.lax.scan(epoch, learner, jax.random.split(key, config.mappo_epochs))
+        return learner, jax.tree.map(jnp.mean, metrics)
+
+    def update(learner, batch, key, hp):
+        raise NotImplementedError("MAPPO is on-policy: the trainer calls update_rollout")
+
+    return Algorithm(
+        name="mappo", init=init, act=act, update=update, metric_names=METRICS,
+        rollout_length=config.mappo_rollout_length, update_rollout=update_rollout,
+    )  # fmt: skip
