@@ -1,0 +1,209 @@
+"""The run directory's files: config.json, metrics.csv, summary.json and curve.png.
+
+metrics.csv is the source of truth for the curves: one row per evaluation per run (sweep point x seed),
+appended and flushed after every chunk; summary.json and curve.png are recomputed from its rows.
+Floats are written with `repr`, so a value read back is bit-identical to the float32 it came from.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import platform
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FIRST_COLUMNS = ("step", "seed")
+AFTER_SWEEP_COLUMNS = ("wall_time", "eval_return", "eval_return_std")
+_PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "mujoco", "mujoco-mjx", "numpy")
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in _PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def human_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if abs(n) < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    raise AssertionError("unreachable")
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write then rename, so a reader (or a crash) never sees half a file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_json(path: Path, obj: Any) -> None:
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def columns(sweep_keys: tuple[str, ...], metric_names: list[str]) -> list[str]:
+    """step, seed, the swept keys, wall_time, eval_return, eval_return_std, then the other metrics sorted."""
+    fixed = set(FIRST_COLUMNS) | set(sweep_keys) | set(AFTER_SWEEP_COLUMNS) | {"env_steps"}
+    rest = sorted(set(metric_names) - fixed)
+    return [*FIRST_COLUMNS, *sweep_keys, *AFTER_SWEEP_COLUMNS, *rest]
+
+
+def chunk_rows(
+    metrics: dict[str, np.ndarray], runs: list[tuple[dict[str, float], int]], wall_time: float
+) -> list[dict[str, Any]]:
+    """One row per run from a chunk's metrics (arrays with a leading [n_runs] axis)."""
+    rows = []
+    for i, (point, seed) in enumerate(runs):
+        row: dict[str, Any] = {
+            "step": int(metrics["env_steps"][i]),
+            "seed": seed,
+            **point,
+            "wall_time": wall_time,
+        }
+        row.update({k: float(v[i]) for k, v in metrics.items() if k != "env_steps"})
+        rows.append(row)
+    return rows
+
+
+def _format(value: Any) -> str:
+    if isinstance(value, bool | int | np.integer):
+        return str(int(value))
+    return repr(float(value))
+
+
+def format_rows(rows: list[dict[str, Any]], header: list[str], with_header: bool) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    if with_header:
+        writer.writerow(header)
+    for row in rows:
+        writer.writerow([_format(row[c]) for c in header])
+    return buf.getvalue()
+
+
+class MetricsCSV:
+    """metrics.csv, appended after every chunk and fsynced so rows are on disk before the checkpoint is."""
+
+    def __init__(self, path: Path, header: list[str]):
+        self.path, self.header = path, header
+
+    def append(self, rows: list[dict[str, Any]]) -> None:
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        with open(self.path, "a") as f:
+            f.write(format_rows(rows, self.header, with_header=new))
+            f.flush()
+            os.fsync(f.fileno())
+
+    def rewrite(self, rows: list[dict[str, Any]]) -> None:
+        write_text_atomic(self.path, format_rows(rows, self.header, with_header=True))
+
+
+def read_rows(path: Path) -> tuple[list[str], list[dict[str, Any]]]:
+    """Header and rows of a metrics.csv, numbers parsed (step and seed as int, the rest as float)."""
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, [])
+        rows = [
+            {c: (int(v) if c in FIRST_COLUMNS else float(v)) for c, v in zip(header, values, strict=True)}
+            for values in reader
+            if values
+        ]
+    return header, rows
+
+
+def group_by_point(
+    rows: list[dict[str, Any]], sweep_keys: tuple[str, ...]
+) -> dict[tuple, list[dict[str, Any]]]:
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault(tuple(row[k] for k in sweep_keys), []).append(row)
+    return groups
+
+
+def eval_curve(rows: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, mean over seeds, std over seeds) of eval_return for one sweep point."""
+    steps = np.array(sorted({r["step"] for r in rows}))
+    by_step: dict[int, list[float]] = {}
+    for r in rows:
+        by_step.setdefault(r["step"], []).append(r["eval_return"])
+    means = np.array([np.mean(by_step[s]) for s in steps])
+    stds = np.array([np.std(by_step[s]) for s in steps])
+    return steps, means, stds
+
+
+def point_label(sweep_keys: tuple[str, ...], point: tuple) -> str:
+    return ", ".join(f"{k}={v:g}" for k, v in zip(sweep_keys, point, strict=True)) or "all seeds"
+
+
+def summarize(rows: list[dict[str, Any]], sweep_keys: tuple[str, ...]) -> dict[str, Any]:
+    """Final eval return mean/std over seeds per sweep point, and the best (point, step) mean."""
+    points, best = [], None
+    for point, group in group_by_point(rows, sweep_keys).items():
+        steps, means, stds = eval_curve(group)
+        finite = np.where(np.isfinite(means), means, -np.inf)
+        top = int(np.argmax(finite))
+        entry = {
+            **dict(zip(sweep_keys, point, strict=True)),
+            "seeds": sorted({r["seed"] for r in group}),
+            "final_step": int(steps[-1]),
+            "final_eval_return_mean": _json_float(means[-1]),
+            "final_eval_return_std": _json_float(stds[-1]),
+            "best_eval_return_mean": _json_float(means[top]),
+            "best_step": int(steps[top]),
+        }
+        points.append(entry)
+        if best is None or finite[top] > best[0]:
+            best = (
+                finite[top],
+                {
+                    **dict(zip(sweep_keys, point, strict=True)),
+                    "step": int(steps[top]),
+                    "eval_return_mean": entry["best_eval_return_mean"],
+                },
+            )
+    return {"sweep_keys": list(sweep_keys), "points": points, "best": best[1] if best else None}
+
+
+def _json_float(x: float) -> float | None:
+    """JSON has no NaN: a diverged run reports null."""
+    return float(x) if math.isfinite(x) else None
+
+
+def plot_curve(rows: list[dict[str, Any]], sweep_keys: tuple[str, ...], path: Path, title: str) -> None:
+    """Eval return vs env steps: mean over seeds, +- std band, one line per sweep point."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # no display on servers; also keeps plotting out of any GUI event loop
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for point, group in group_by_point(rows, sweep_keys).items():
+        steps, means, stds = eval_curve(group)
+        n_seeds = len({r["seed"] for r in group})
+        (line,) = ax.plot(steps, means, label=f"{point_label(sweep_keys, point)} ({n_seeds} seeds)")
+        ax.fill_between(steps, means - stds, means + stds, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("env steps (per seed)")
+    ax.set_ylabel("eval return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)

@@ -1,0 +1,501 @@
+"""`python -m cpig_jax.run`: train, evaluate, write outputs, checkpoint, resume. See `--help` and README.
+
+The host loop around the trainer: parse and validate everything first (exit 2, one line, no traceback),
+check the replay buffers fit the device, then run `config.n_chunks` jitted chunks of `eval_every` env
+steps for all (sweep point, seed) runs at once. After each chunk its metrics rows are appended to
+metrics.csv (fsynced), then, when due, the full state is checkpointed. SIGINT/SIGTERM only set a flag:
+the current chunk finishes, is recorded and checkpointed, and the process exits 130/143.
+
+Exit status: 0 done; 1 non-finite loss or parameters (the last good checkpoint is kept); 2 bad flags,
+config, or a refused checkpoint; 130 / 143 stopped by SIGINT / SIGTERM after saving a checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from cpig_jax import checkpoint, cli_config, outputs
+from cpig_jax.checkpoint import CheckpointError
+from cpig_jax.cli_config import RunSpec
+from cpig_jax.config import ALGOS, SWEEPABLE, ConfigError, make_hparams
+from cpig_jax.progress import Progress
+from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+
+DEFAULT_CHECKPOINT_EVERY = 100_000  # env steps per seed
+RESUME_FLAGS = ("steps", "checkpoint_every")  # the only flags a resumed run may change
+CPU_MEMORY_FRACTION = 0.5  # the state plus its host copy while checkpointing must fit the free RAM
+DEVICE_MEMORY_FRACTION = 0.9  # leave room on an accelerator for parameters, activations and XLA
+
+
+class UsageError(Exception):
+    """A user error that is not about one config field (out dir, resume, memory); exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, not argparse's usage + error
+        sys.stderr.write(f"cpig_jax.run: error: {message} (see --help)\n")
+        sys.exit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="python -m cpig_jax.run",
+        description="Train CPIG (or a variant or baseline) on one env; seeds and a hyperparameter grid run "
+        "in one vmapped program. With only --env, the paper's settings for that env are used.",
+        epilog=(
+            "Outputs (in --out): config.json, metrics.csv (one row per eval point per run), summary.json, "
+            "curve.png, checkpoints/. Exit status: 0 done; 1 non-finite loss or parameters (last good "
+            "checkpoint kept); 2 bad flag, config or checkpoint; 130/143 stopped by SIGINT/SIGTERM after a "
+            "checkpoint."
+        ),
+        allow_abbrev=False,
+    )
+    a = p.add_argument
+    a("--env", help=f"environment: {', '.join(envs.registered())}")
+    a("--reward", help="reward type: dense (default) or sparse")
+    a("--algo", help=f"algorithm (default cpig): {', '.join(ALGOS)}")
+    a("--seeds", type=int, metavar="N", help="number of seeds, run side by side (default 1)")
+    a("--seed", type=int, metavar="S", help="first seed; the seeds are S, S+1, ..., S+N-1 (default 0)")
+    a(
+        "--steps",
+        type=int,
+        metavar="N",
+        help="env steps per seed (config total_steps); rounded up to a "
+        "multiple of --eval-every. With --resume: continue (or extend) the run to N steps",
+    )
+    a("--n-envs", type=int, metavar="N", help="parallel training envs per seed (must divide --eval-every)")
+    a("--eval-every", type=int, metavar="N", help="env steps between evaluations; one jitted chunk each")
+    a("--eval-episodes", type=int, metavar="N", help="episodes per evaluation")
+    a(
+        "--out",
+        metavar="DIR",
+        help="output directory (default runs/<env>-<algo>-<timestamp>/); must be new or empty",
+    )
+    a(
+        "--config",
+        metavar="FILE",
+        help="TOML (.toml) or JSON (.json) mapping of config keys, with an optional "
+        "'sweep' table of key -> list; flags and --set override it",
+    )
+    a(
+        "--set",
+        action="append",
+        default=None,
+        metavar="KEY=VALUE",
+        help="set any config field, e.g. --set "
+        "actor_lr=3e-4 --set critic_hidden=256,256 (repeatable; unknown keys are errors)",
+    )
+    a(
+        "--sweep",
+        action="append",
+        default=None,
+        metavar="KEY=V1,V2",
+        help="grid over a float hyperparameter "
+        f"(repeatable; grid x seeds run in one program): {', '.join(SWEEPABLE)}",
+    )
+    a(
+        "--resume",
+        metavar="DIR",
+        help="continue the run in DIR from its latest checkpoint (its config.json "
+        "gives every setting; only --steps and --checkpoint-every may be added)",
+    )
+    a(
+        "--checkpoint-every",
+        type=int,
+        metavar="N",
+        help=f"env steps between checkpoints, rounded up to whole "
+        f"chunks (default {DEFAULT_CHECKPOINT_EVERY}); one is always saved at the end and on SIGINT/SIGTERM",
+    )
+    return p
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    spec: RunSpec
+    out: Path
+    resume: bool
+    checkpoint_every: int  # env steps per seed
+
+
+def given(args: argparse.Namespace) -> dict[str, Any]:
+    return {k: v for k, v in vars(args).items() if v is not None}
+
+
+def plan_fresh(args: argparse.Namespace, now: datetime.datetime) -> Plan:
+    flags = {k: v for k, v in given(args).items() if k in ("env", "reward", *cli_config.FLAG_FIELDS)}
+    spec = cli_config.resolve(flags, args.set or [], args.sweep or [], args.config)
+    cfg = spec.config
+    out = Path(args.out) if args.out else Path("runs") / f"{cfg.env}-{cfg.algo}-{now:%Y%m%d-%H%M%S}"
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UsageError(
+            f"--out {out}: exists and is not empty; continue it with --resume {out} or pick another --out"
+        )
+    return Plan(spec, out, resume=False, checkpoint_every=_checkpoint_every(args))
+
+
+def plan_resume(args: argparse.Namespace) -> Plan:
+    extra = sorted(set(given(args)) - {"resume", *RESUME_FLAGS})
+    if extra:
+        flags = ", ".join("--" + k.replace("_", "-") for k in extra)
+        raise UsageError(
+            f"--resume: {flags} cannot be changed on resume (settings come from the run's config.json); "
+            "only --steps and --checkpoint-every may be given"
+        )
+    out = Path(args.resume)
+    saved = _read_json(out / "config.json", "--resume")
+    try:
+        spec = cli_config.spec_from_json(saved)
+    except (KeyError, TypeError) as err:
+        raise UsageError(f"--resume {out}: config.json is incomplete ({err})") from None
+    if args.steps is not None:
+        cli_config.check_flag_ranges({"steps": args.steps})
+        spec = dataclasses.replace(
+            spec, config=cli_config.round_total_steps(spec.config.replace(total_steps=args.steps))
+        )
+    every = args.checkpoint_every if args.checkpoint_every is not None else saved.get("checkpoint_every")
+    return Plan(spec, out, resume=True, checkpoint_every=_checkpoint_every(args, every))
+
+
+def _checkpoint_every(args: argparse.Namespace, fallback: int | None = None) -> int:
+    every = (
+        args.checkpoint_every if args.checkpoint_every is not None else (fallback or DEFAULT_CHECKPOINT_EVERY)
+    )
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise UsageError(f"--checkpoint-every={every!r}: must be an integer >= 1 (env steps)")
+    return every
+
+
+def _read_json(path: Path, flag: str) -> dict[str, Any]:
+    import json
+
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UsageError(
+            f"{flag} {path.parent}: no config.json there (not a cpig_jax run directory)"
+        ) from None
+    except (OSError, ValueError) as err:
+        raise UsageError(f"{flag} {path.parent}: config.json is unreadable ({err})") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"{flag} {path.parent}: config.json is not a JSON object")
+    return data
+
+
+def memory_budget(device: jax.Device) -> tuple[int | None, str]:
+    """Bytes the replay buffers may take on `device`, and how that was decided."""
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    if stats and stats.get("bytes_limit"):
+        limit = int(stats["bytes_limit"])
+        return int(
+            limit * DEVICE_MEMORY_FRACTION
+        ), f"{DEVICE_MEMORY_FRACTION:.0%} of {outputs.human_bytes(limit)} device memory"
+    try:
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None, "unknown memory size"
+    return int(
+        free * CPU_MEMORY_FRACTION
+    ), f"{CPU_MEMORY_FRACTION:.0%} of {outputs.human_bytes(free)} free RAM"
+
+
+def describe_device(device: jax.Device) -> str:
+    return f"{device.platform}:{device.id} ({device.device_kind})"
+
+
+def run_label(point: dict[str, float], seed: int) -> str:
+    return ", ".join([f"seed={seed}", *(f"{k}={v:g}" for k, v in point.items())])
+
+
+def first_non_finite(
+    metrics: dict[str, np.ndarray], params_finite: np.ndarray
+) -> tuple[str, int, float] | None:
+    """(metric, run index, value) of the first non-finite loss/metric or parameter set, else None.
+
+    train_* metrics are NaN by design when no training episode ended in the chunk, so they are skipped.
+    """
+    names = sorted(
+        (k for k in metrics if not k.startswith("train_") and k != "env_steps"),
+        key=lambda k: (not k.endswith("_loss"), k),
+    )
+    for name in names:
+        values = np.asarray(metrics[name])
+        if np.issubdtype(values.dtype, np.floating):
+            bad = np.flatnonzero(~np.isfinite(values))
+            if bad.size:
+                return name, int(bad[0]), float(values[bad[0]])
+    bad = np.flatnonzero(~np.asarray(params_finite))
+    return ("parameters", int(bad[0]), math.nan) if bad.size else None
+
+
+@jax.jit
+def _params_finite(learner: Any) -> jax.Array:
+    """Per run: are all float leaves of the learner (parameters, optimiser and EMA state) finite?"""
+    leaves = [x for x in jax.tree.leaves(learner) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    flags = [jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1) for x in leaves]
+    return jnp.all(jnp.stack(flags), axis=0)
+
+
+class StopSignals:
+    """SIGINT/SIGTERM set `signum`; the loop saves a checkpoint after the current chunk and exits.
+
+    A second signal gets the default behaviour (KeyboardInterrupt / termination): the last complete
+    checkpoint stays valid because saves are atomic.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.signum = signum
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        name = signal.Signals(signum).name
+        sys.stderr.write(
+            f"\n{name}: finishing the current chunk, then saving a checkpoint (again to abort)\n"
+        )
+
+    def __enter__(self) -> StopSignals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def identity_of(spec: RunSpec) -> dict[str, Any]:
+    """What a checkpoint must have been written for (total_steps may change: --steps extends a run)."""
+    payload = cli_config.spec_to_json(spec)
+    for key in cli_config.HASH_EXEMPT:
+        payload["config"].pop(key)
+    return {
+        "env": spec.config.env,
+        "algo": spec.config.algo,
+        "n_runs": len(spec.runs),
+        "spec_hash": cli_config.spec_hash(spec),
+        "config": payload["config"],
+        "sweep": payload["sweep"],
+        "seeds": payload["seeds"],
+    }
+
+
+def prepare(plan: Plan) -> tuple[Any, Any, Any, dict]:
+    """Build the trainer and check the replay buffers fit: before anything is compiled or written."""
+    cfg, runs = plan.spec.config, plan.spec.runs
+    try:
+        trainer = make_trainer(cfg, envs.make(cfg.env, cfg.reward, **cfg.env_kwargs))
+    except ValueError as err:  # e.g. an algorithm not implemented yet
+        raise UsageError(f"algo={cfg.algo!r}: {err}") from None
+    device = jax.devices()[0]
+    per_run, (budget, how) = trainer.buffer_bytes_per_seed, memory_budget(device)
+    need = per_run * len(runs)
+    print(
+        f"replay buffers: {len(runs)} runs x {outputs.human_bytes(per_run)} = {outputs.human_bytes(need)} "
+        f"on {describe_device(device)}",
+        flush=True,
+    )
+    if budget is not None and need > budget:
+        raise UsageError(
+            f"buffer_size={cfg.buffer_size}: the replay buffers need {outputs.human_bytes(need)} for "
+            f"{len(runs)} runs, more than {how}; lower buffer_size, --seeds or the sweep"
+        )
+    keys = seed_keys([seed for _, seed in runs])
+    hparams = stack_hparams([make_hparams(cfg, **point) for point, _ in runs])
+    template = jax.eval_shape(trainer.init_batch, keys, hparams)
+    return trainer, keys, hparams, {"template": template, "device": describe_device(device)}
+
+
+def start_fresh(plan: Plan, trainer: Any, keys: Any, hparams: Any, device: str, argv: list[str]) -> dict:
+    plan.out.mkdir(parents=True, exist_ok=True)
+    outputs.write_json(
+        plan.out / "config.json",
+        {
+            **cli_config.spec_to_json(plan.spec),
+            "checkpoint_every": plan.checkpoint_every,
+            "command": ["python", "-m", "cpig_jax.run", *argv],
+            "created": datetime.datetime.now().isoformat(timespec="seconds"),
+            "device": device,
+            "versions": outputs.versions(),
+        },
+    )
+    return {"state": trainer.init_batch(keys, hparams), "chunk": 0, "wall": 0.0, "rows": [], "header": None}
+
+
+def start_resumed(plan: Plan, template: Any, argv: list[str]) -> dict:
+    """Restore the latest checkpoint and the metrics rows up to it; refuse (nothing written) on a mismatch."""
+    cfg, n_runs = plan.spec.config, len(plan.spec.runs)
+    ckpt = checkpoint.latest(plan.out / "checkpoints")
+    if ckpt is None:
+        raise UsageError(f"--resume {plan.out}: no complete checkpoint in {plan.out / 'checkpoints'}")
+    state, meta = checkpoint.restore(ckpt, template, identity_of(plan.spec))
+    step = meta["step"]
+    if step % cfg.eval_every:
+        raise CheckpointError(f"{ckpt}: step {step} is not a whole number of chunks of {cfg.eval_every}")
+    chunk = step // cfg.eval_every
+    try:
+        header, rows = outputs.read_rows(plan.out / "metrics.csv")
+    except (OSError, ValueError, KeyError) as err:
+        raise UsageError(f"--resume {plan.out}: metrics.csv is missing or unreadable ({err})") from None
+    kept = [r for r in rows if r["step"] <= step]
+    if len(kept) != chunk * n_runs:
+        raise UsageError(
+            f"--resume {plan.out}: metrics.csv has {len(kept)} rows up to step {step}, expected "
+            f"{chunk * n_runs} ({chunk} evals x {n_runs} runs)"
+        )
+    # Everything checked: from here on the run directory is changed.
+    outputs.MetricsCSV(plan.out / "metrics.csv", header).rewrite(kept)
+    saved = _read_json(plan.out / "config.json", "--resume")
+    saved["config"]["total_steps"] = cfg.total_steps
+    saved["checkpoint_every"] = plan.checkpoint_every
+    saved.setdefault("resumed", []).append(
+        {
+            "from_step": step,
+            "command": ["python", "-m", "cpig_jax.run", *argv],
+            "time": datetime.datetime.now().isoformat(timespec="seconds"),
+        }
+    )
+    outputs.write_json(plan.out / "config.json", saved)
+    print(f"resuming {plan.out} from {ckpt.name} (env step {step} of {cfg.total_steps})", flush=True)
+    return {
+        "state": state,
+        "chunk": chunk,
+        "wall": float(meta.get("wall_time", 0.0)),
+        "rows": kept,
+        "header": header,
+    }
+
+
+def eval_text(rows: list[dict[str, Any]], sweep_keys: tuple[str, ...]) -> str:
+    """Latest eval return, mean over seeds; with a sweep, the best point's."""
+    means = {
+        p: float(np.mean([r["eval_return"] for r in g]))
+        for p, g in outputs.group_by_point(rows, sweep_keys).items()
+    }
+    if not means:
+        return ""
+    point = max(means, key=lambda p: means[p] if math.isfinite(means[p]) else -math.inf)
+    if not sweep_keys:
+        return f"eval {means[point]:.3g}"
+    return f"best eval {means[point]:.3g} ({outputs.point_label(sweep_keys, point)})"
+
+
+def train(plan: Plan, trainer: Any, start: dict, stop: StopSignals) -> int:
+    """The chunk loop; returns the exit status."""
+    spec, cfg = plan.spec, plan.spec.config
+    runs, ckpt_dir = spec.runs, plan.out / "checkpoints"
+    every_chunks = max(1, math.ceil(plan.checkpoint_every / cfg.eval_every))
+    state, rows, header, wall0 = start["state"], start["rows"], start["header"], start["wall"]
+    # Restored arrays are committed to a device and a fresh state is not; committing both the same way
+    # gives a resumed run the very program (and persistent-cache entry) that the uninterrupted one ran.
+    state = jax.device_put(state, jax.devices()[0])
+    writer = outputs.MetricsCSV(plan.out / "metrics.csv", header) if header else None
+    identity, progress, t0 = identity_of(spec), Progress(cfg.n_chunks * cfg.eval_every), time.monotonic()
+    last_ckpt = checkpoint.latest(ckpt_dir)
+    for chunk in range(start["chunk"], cfg.n_chunks):
+        state, metrics = trainer.train_chunk_batch(state, chunk >= cfg.warmup_chunks)
+        metrics = jax.device_get(metrics)
+        params_finite = np.asarray(_params_finite(state.learner))
+        wall = wall0 + time.monotonic() - t0
+        new_rows = outputs.chunk_rows(metrics, runs, wall)
+        if writer is None:
+            writer = outputs.MetricsCSV(
+                plan.out / "metrics.csv", outputs.columns(spec.sweep_keys, list(metrics))
+            )
+        writer.append(new_rows)
+        rows += new_rows
+        step = int(metrics["env_steps"][0])
+        compiled = chunk in (
+            start["chunk"],
+            cfg.warmup_chunks,
+        )  # first warm-up / learning chunk of this process
+        text = eval_text(new_rows, spec.sweep_keys)
+        progress.update(step, text, force=chunk == cfg.n_chunks - 1, compiled=compiled)
+        bad = first_non_finite(metrics, params_finite)
+        if bad:
+            progress.close()
+            name, run, value = bad
+            kept = f"last good checkpoint: {last_ckpt}" if last_ckpt else "no checkpoint was saved yet"
+            sys.stderr.write(
+                f"non-finite {name} ({value}) in run {run_label(*runs[run])} at env step {step}; "
+                f"stopped without saving this state; {kept}\n"
+            )
+            return 1
+        if chunk == cfg.n_chunks - 1 or (chunk + 1) % every_chunks == 0 or stop.signum:
+            last_ckpt = checkpoint.save(
+                ckpt_dir, step, state, identity, {"wall_time": wall, "chunk": chunk + 1}
+            )
+        if stop.signum:
+            progress.close()
+            finish(plan, rows)
+            print(
+                f"stopped at env step {step}; checkpoint {last_ckpt}; continue with: "
+                f"python -m cpig_jax.run --resume {plan.out}",
+                flush=True,
+            )
+            return 128 + stop.signum
+    progress.close()
+    finish(plan, rows)
+    return 0
+
+
+def finish(plan: Plan, rows: list[dict[str, Any]]) -> None:
+    """summary.json and curve.png from the metrics rows; a one-line summary per sweep point."""
+    if not rows:
+        return
+    spec = plan.spec
+    summary = outputs.summarize(rows, spec.sweep_keys)
+    outputs.write_json(plan.out / "summary.json", summary)
+    title = f"{spec.config.env} ({spec.config.reward}), {spec.config.algo}"
+    outputs.plot_curve(rows, spec.sweep_keys, plan.out / "curve.png", title)
+    for entry in summary["points"]:
+        label = outputs.point_label(spec.sweep_keys, tuple(entry[k] for k in spec.sweep_keys))
+        print(
+            f"final eval return at step {entry['final_step']} ({label}, {len(entry['seeds'])} seeds): "
+            f"{entry['final_eval_return_mean']} +- {entry['final_eval_return_std']}"
+        )
+    print(f"outputs in {plan.out}", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser().parse_args(argv)
+    try:
+        plan = plan_resume(args) if args.resume else plan_fresh(args, datetime.datetime.now())
+        trainer, keys, hparams, info = prepare(plan)
+        with StopSignals() as stop:
+            if plan.resume:
+                start = start_resumed(plan, info["template"], argv)
+            else:
+                start = start_fresh(plan, trainer, keys, hparams, info["device"], argv)
+            done_steps = start["chunk"] * plan.spec.config.eval_every
+            if start["chunk"] >= plan.spec.config.n_chunks:
+                print(f"{plan.out}: already at env step {done_steps}; nothing to run")
+                finish(plan, start["rows"])
+                return 0
+            return train(plan, trainer, start, stop)
+    except (ConfigError, UsageError, CheckpointError) as err:
+        sys.stderr.write(f"cpig_jax.run: error: {err}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("cpig_jax.run: aborted; the last complete checkpoint (if any) is unchanged\n")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,355 @@
+"""`python -m cpig_jax.run` end to end, as a subprocess, on tiny configs.
+
+Every training run here has 4 (sweep point, seed) runs and the same shapes, so all of them share the
+compiled chunks; a persistent compilation cache shared by the subprocesses pays for compiling once.
+The pure pieces (coercion, precedence, columns, summaries, progress text) are unit-tested at the end.
+"""
+
+import csv
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cpig_jax import checkpoint, cli_config, outputs, progress
+from cpig_jax.config import ConfigError
+from cpig_jax.run import first_non_finite, main
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "--env", "navigation", "--eval-every", "100", "--n-envs", "2", "--eval-episodes", "2",
+    "--set", "warmup_steps=100", "--set", "batch_size=16", "--set", "buffer_size=2000",
+    "--set", "actor_hidden=16", "--set", "actor_layers=2", "--set", "critic_hidden=16,16",
+    "--set", "code_dim=4", "--set", "encoder_hidden=8", "--set", "decoder_hidden=8",
+    "--set", "updates_per_step=1", "--set", "history_len=2",
+]  # fmt: skip
+FOUR_SEEDS = [*TINY, "--seeds", "4"]
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("jax_cache")
+
+
+def cli(args, cache_dir, **popen):
+    """Start the CLI; JAX_COMPILATION_CACHE_DIR lets later runs load what the first one compiled."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache_dir)}
+    cmd = [sys.executable, "-m", "cpig_jax.run", *map(str, args)]
+    pipes = dict(stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, **pipes, **popen)
+
+
+def run_cli(args, cache_dir, timeout=400):
+    proc = cli(args, cache_dir)
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
+
+
+def ok(args, cache_dir):
+    rc, out, err = run_cli(args, cache_dir)
+    assert rc == 0, err[-3000:]
+    return out
+
+
+def run_main(args, capsys):
+    """The CLI in this process (cheaper than a subprocess where nothing is trained)."""
+    try:
+        rc = main([str(a) for a in args])
+    except SystemExit as exit_:  # argparse's --help and usage errors
+        rc = exit_.code
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def csv_rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def without_wall_time(rows):
+    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+
+
+def snapshot(directory):
+    """Every file under `directory` with a hash of its bytes: to show nothing was touched."""
+    return {
+        str(p.relative_to(directory)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(directory.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, cache_dir):
+    """4 chunks (1 warm-up, 3 learning) x 4 seeds, uninterrupted, a checkpoint after every chunk."""
+    out = tmp_path_factory.mktemp("runs") / "reference"
+    ok([*FOUR_SEEDS, "--steps", 400, "--checkpoint-every", 100, "--out", out], cache_dir)
+    return out
+
+
+@pytest.mark.slow
+def test_tiny_run_writes_every_output(reference):
+    assert sorted(p.name for p in reference.iterdir()) == [
+        "checkpoints", "config.json", "curve.png", "metrics.csv", "summary.json",
+    ]  # fmt: skip
+    header, *_ = list(csv.reader(open(reference / "metrics.csv")))
+    assert header[:5] == ["step", "seed", "wall_time", "eval_return", "eval_return_std"]
+    rest = header[5:]
+    assert rest == sorted(rest) and {"critic_loss", "actor_loss", "train_return", "perplexity"} <= set(rest)
+    rows = csv_rows(reference / "metrics.csv")
+    expected = [(step, seed) for step in (100, 200, 300, 400) for seed in range(4)]
+    assert [(int(r["step"]), int(r["seed"])) for r in rows] == expected
+    assert all(np.isfinite(float(r["eval_return"])) for r in rows)
+    config = json.loads((reference / "config.json").read_text())
+    assert config["config"]["total_steps"] == 400 and config["config"]["actor_hidden"] == 16
+    assert config["seeds"] == [0, 1, 2, 3] and config["sweep"] == {}
+    assert {"jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "mujoco", "python"} <= config[
+        "versions"
+    ].keys()
+    assert config["device"].startswith("cpu")
+    summary = json.loads((reference / "summary.json").read_text())
+    final = [float(r["eval_return"]) for r in rows if r["step"] == "400"]
+    assert summary["points"][0]["final_eval_return_mean"] == pytest.approx(np.mean(final))
+    assert summary["points"][0]["final_eval_return_std"] == pytest.approx(np.std(final))
+    assert (reference / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # Only the latest checkpoint is kept once it is complete.
+    assert [p.name for p in (reference / "checkpoints").iterdir()] == ["step_400"]
+
+
+@pytest.mark.slow
+def test_sweep_two_seeds_by_two_learning_rates_in_one_program(tmp_path, cache_dir):
+    out = tmp_path / "sweep"
+    sweep = ["--seeds", 2, "--seed", 5, "--sweep", "actor_lr=1e-3,1e-2"]
+    stdout = ok([*TINY, *sweep, "--steps", 200, "--out", out], cache_dir)
+    header = next(csv.reader(open(out / "metrics.csv")))
+    assert header[:6] == ["step", "seed", "actor_lr", "wall_time", "eval_return", "eval_return_std"]
+    rows = csv_rows(out / "metrics.csv")
+    assert len(rows) == 2 * 4
+    runs = [(int(r["seed"]), float(r["actor_lr"])) for r in rows if r["step"] == "200"]
+    assert runs == [(5, 1e-3), (6, 1e-3), (5, 1e-2), (6, 1e-2)]
+    config = json.loads((out / "config.json").read_text())
+    assert config["sweep"] == {"actor_lr": [1e-3, 1e-2]}
+    assert config["runs"] == [{"seed": s, "actor_lr": lr} for s, lr in runs]
+    summary = json.loads((out / "summary.json").read_text())
+    assert [p["actor_lr"] for p in summary["points"]] == [1e-3, 1e-2]
+    assert all(p["seeds"] == [5, 6] for p in summary["points"])
+    assert "actor_lr=0.01" in stdout
+
+
+@pytest.mark.slow
+def test_interrupted_and_resumed_equals_uninterrupted(reference, tmp_path, cache_dir):
+    out = tmp_path / "halves"
+    ok([*FOUR_SEEDS, "--steps", 200, "--checkpoint-every", 100, "--out", out], cache_dir)
+    assert checkpoint.latest(out / "checkpoints").name == "step_200"
+    stdout = ok(["--resume", out, "--steps", 400], cache_dir)
+    assert "resuming" in stdout and "step 200" in stdout
+    rows, reference_rows = csv_rows(out / "metrics.csv"), csv_rows(reference / "metrics.csv")
+    assert without_wall_time(rows) == without_wall_time(reference_rows)
+    resumed = checkpoint.read_arrays(out / "checkpoints" / "step_400")
+    uninterrupted = checkpoint.read_arrays(reference / "checkpoints" / "step_400")
+    assert resumed.keys() == uninterrupted.keys()
+    assert any("learner" in k for k in resumed) and any("buffer" in k for k in resumed)
+    for name, array in uninterrupted.items():
+        np.testing.assert_array_equal(resumed[name], array, err_msg=name)  # bit-exact, keys and buffer too
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["total_steps"] == 400 and config["resumed"][0]["from_step"] == 200
+
+
+@pytest.mark.slow
+def test_sigint_saves_a_resumable_checkpoint(reference, tmp_path, cache_dir):
+    out = tmp_path / "interrupted"
+    proc = cli([*FOUR_SEEDS, "--steps", 3000, "--checkpoint-every", 100, "--out", out], cache_dir)
+    deadline = time.monotonic() + 300
+    while checkpoint.latest(out / "checkpoints") is None:
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()[-3000:]
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err[-3000:]
+    assert "SIGINT" in err
+    stopped = checkpoint.step_of(checkpoint.latest(out / "checkpoints"))
+    assert 100 <= stopped < 3000
+    rows = csv_rows(out / "metrics.csv")
+    assert max(int(r["step"]) for r in rows) == stopped  # every recorded chunk is in the checkpoint
+    ok(["--resume", out, "--steps", stopped + 100], cache_dir)
+    rows = csv_rows(out / "metrics.csv")
+    assert [int(r["step"]) for r in rows[::4]] == list(range(100, stopped + 200, 100))
+    reference_rows = without_wall_time(csv_rows(reference / "metrics.csv"))
+    assert without_wall_time(rows)[: len(reference_rows)] == reference_rows[: len(rows)]
+
+
+@pytest.mark.slow
+def test_corrupt_checkpoint_is_refused_and_nothing_is_touched(reference, tmp_path, cache_dir):
+    out = tmp_path / "corrupt"
+    shutil.copytree(reference, out)
+    state_dir = out / "checkpoints" / "step_400" / "state"
+    data = max((p for p in state_dir.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    blob = bytearray(data.read_bytes())
+    blob[len(blob) // 2 : len(blob) // 2 + 64] = bytes(range(64))  # damage that keeps the file's size
+    data.write_bytes(bytes(blob))
+    before = snapshot(out)
+    rc, _, err = run_cli(["--resume", out, "--steps", 500], cache_dir)
+    assert rc == 2, err[-3000:]
+    assert len(err.strip().splitlines()) == 1 and "refusing to resume" in err
+    assert snapshot(out) == before
+
+
+@pytest.mark.slow
+def test_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, cache_dir):
+    out = tmp_path / "diverged"
+    sweep = ["--seeds", 2, "--sweep", "critic_lr=1e-3,1e30"]  # 4 runs: the compiled chunks are reused
+    rc, _, err = run_cli([*TINY, *sweep, "--steps", 400, "--checkpoint-every", 100, "--out", out], cache_dir)
+    assert rc == 1, err[-3000:]
+    message = err.strip().splitlines()[-1]
+    assert message.startswith("non-finite") and "critic_lr=1e+30" in message and "env step 200" in message
+    assert "step_100" in message
+    assert [p.name for p in (out / "checkpoints").iterdir()] == ["step_100"]  # the bad state was not saved
+    assert max(int(r["step"]) for r in csv_rows(out / "metrics.csv")) == 200
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("key, value", [("algo", "cpig_wo_sr"), ("actor_hidden", 32), ("env", "reference")])
+def test_checkpoint_of_another_run_is_refused(reference, tmp_path, capsys, key, value):
+    out = tmp_path / "other"
+    shutil.copytree(reference, out)
+    config = json.loads((out / "config.json").read_text())
+    config["config"][key] = value
+    (out / "config.json").write_text(json.dumps(config))
+    before = snapshot(out)
+    rc, _, err = run_main(["--resume", out, "--steps", 500], capsys)
+    assert rc == 2, err[-3000:]
+    assert len(err.strip().splitlines()) == 1 and key in err and "refusing to resume" in err
+    assert snapshot(out) == before
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--env", "nope"], ["env", "nope", "navigation"]),
+        (["--env", "navigation", "--steps", "-5"], ["--steps", "-5", ">= 1"]),
+        (["--env", "navigation", "--set", "lr=abc"], ["lr", "actor_lr", "critic_lr"]),
+        (["--env", "navigation", "--set", "actor_lr=abc"], ["actor_lr", "abc", "number"]),
+        (["--env", "navigation", "--set", "no_such_key=1"], ["no_such_key", "allowed keys", "batch_size"]),
+    ],
+)
+def test_bad_values_exit_2_with_one_line(tmp_path, cache_dir, args, words):
+    rc, _, err = run_cli([*args, "--out", tmp_path / "never"], cache_dir, timeout=120)
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+    assert not (tmp_path / "never").exists()
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--env", "navigation", "--sweep", "n_envs=1,2"], ["n_envs", "sweepable", "actor_lr"]),
+        (["--env", "navigation", "--sweep", "gamma=0.9,1.5"], ["gamma", "1.5", "(0, 1)"]),
+        (["--env", "navigation", "--seeds", "two"], ["--seeds", "two"]),
+        (["--env", "navigation", "--set", "critic_hidden=16,a"], ["critic_hidden", "integer"]),
+        (["--env", "navigation", "--set", "buffer_size=10000000000000"], ["buffer_size", "RAM"]),
+        (["--env", "navigation", "--steps", "100", "--set", "total_steps=100"], ["total_steps", "--steps"]),
+        (["--resume", "."], ["config.json"]),
+    ],
+)
+def test_more_bad_values_exit_2_with_one_line(tmp_path, capsys, args, words):
+    rc, _, err = run_main([*args, "--out", tmp_path / "never"] if "--env" in args else args, capsys)
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+    assert not (tmp_path / "never").exists()
+
+
+def test_out_dir_in_use_and_resume_with_other_flags_are_refused(tmp_path, capsys):
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "metrics.csv").write_text("step\n")
+    rc, _, err = run_main(["--env", "navigation", "--out", tmp_path / "old"], capsys)
+    assert rc == 2 and "--resume" in err and len(err.strip().splitlines()) == 1
+    rc, _, err = run_main(["--resume", tmp_path, "--set", "actor_lr=1e-3"], capsys)
+    assert rc == 2 and "--set" in err and len(err.strip().splitlines()) == 1
+
+
+def test_help_documents_every_flag(capsys):
+    rc, out, _ = run_main(["--help"], capsys)
+    assert rc == 0
+    flags = (
+        "--env --reward --algo --seeds --seed --steps --n-envs --eval-every --eval-episodes --out --config "
+    )
+    for flag in (flags + "--set --sweep --resume --checkpoint-every").split():
+        assert f"  {flag} " in out
+
+
+# --- pure pieces ---
+
+
+def test_coercion_follows_the_field_types():
+    types = cli_config.field_types()
+    assert cli_config.coerce("16,16", types["critic_hidden"], "critic_hidden") == (16, 16)
+    assert cli_config.coerce([8], types["decoder_hidden"], "decoder_hidden") == (8,)
+    assert cli_config.coerce("1e5", types["total_steps"], "total_steps") == 100_000
+    assert cli_config.coerce("off", types["q_normalize"], "q_normalize") is False
+    options = cli_config.coerce('{"b": 2, "a": [1]}', types["env_options"], "env_options")
+    assert options == (("a", (1,)), ("b", 2))
+    for value, name in (("abc", "actor_lr"), ("1.5", "n_envs"), ("maybe", "q_normalize"), ("nan", "gamma")):
+        with pytest.raises(ConfigError, match=name):
+            cli_config.coerce(value, types[name], name)
+
+
+def test_precedence_config_file_then_flags_then_set(tmp_path):
+    file = tmp_path / "c.toml"
+    file.write_text('env = "navigation"\nn_envs = 5\nactor_lr = 1e-3\n[sweep]\nalpha = [0.05, 0.2]\n')
+    spec = cli_config.resolve({"n_envs": 2, "steps": 150}, ["actor_lr=2e-3"], ["gamma=0.9,0.95"], str(file))
+    assert spec.config.n_envs == 2 and spec.config.actor_lr == 2e-3
+    assert spec.config.total_steps == 1000  # rounded up to whole chunks of the paper's eval_every
+    assert spec.sweep == (("alpha", (0.05, 0.2)), ("gamma", (0.9, 0.95)))
+    assert spec.runs[:2] == [({"alpha": 0.05, "gamma": 0.9}, 0), ({"alpha": 0.05, "gamma": 0.95}, 0)]
+    with pytest.raises(ConfigError, match="also given by --steps"):
+        cli_config.resolve({"env": "navigation", "steps": 100}, ["total_steps=200"], [], None)
+    assert cli_config.spec_from_json(json.loads(json.dumps(cli_config.spec_to_json(spec)))) == spec
+
+
+def test_columns_rows_and_summary():
+    header = outputs.columns(
+        ("actor_lr",), ["q_mean", "eval_return", "actor_loss", "env_steps", "eval_return_std"]
+    )
+    assert header[:6] == ["step", "seed", "actor_lr", "wall_time", "eval_return", "eval_return_std"]
+    assert header[6:] == ["actor_loss", "q_mean"]
+    runs = [({"actor_lr": 0.1}, 0), ({"actor_lr": 0.1}, 1), ({"actor_lr": 0.2}, 0), ({"actor_lr": 0.2}, 1)]
+    metrics = {"env_steps": np.full(4, 100), "eval_return": np.float32([1, 3, 5, np.nan]),
+               "eval_return_std": np.zeros(4), "actor_loss": np.ones(4), "q_mean": np.ones(4)}  # fmt: skip
+    rows = outputs.chunk_rows(metrics, runs, wall_time=1.5)
+    summary = outputs.summarize(rows, ("actor_lr",))
+    assert summary["points"][0]["final_eval_return_mean"] == 2.0 and summary["points"][0]["seeds"] == [0, 1]
+    assert summary["points"][1]["final_eval_return_mean"] is None  # NaN -> null in JSON
+    assert summary["best"] == {"actor_lr": 0.1, "step": 100, "eval_return_mean": 2.0}
+    text = outputs.format_rows(rows, header, with_header=True)
+    assert text.splitlines()[1] == "100,0,0.1,1.5,1.0,0.0,1.0,1.0"
+
+
+def test_first_non_finite_names_losses_first_and_skips_train_metrics():
+    metrics = {"eval_return": np.float32([1, np.nan]), "critic_loss": np.float32([np.inf, 0]),
+               "train_return": np.float32([np.nan, np.nan]), "env_steps": np.int32([5, 5])}  # fmt: skip
+    assert first_non_finite(metrics, np.array([True, True])) == ("critic_loss", 0, np.inf)
+    assert first_non_finite({"train_return": metrics["train_return"]}, np.array([True, False]))[:2] == (
+        "parameters", 1,
+    )  # fmt: skip
+    assert first_non_finite({"eval_return": np.float32([1, 2])}, np.array([True, True])) is None
+
+
+def test_progress_line():
+    line = progress.format_line(3000, 20000, 850.0, "eval -12.3")
+    assert "3000/20000 env steps" in line and "15%" in line and "850 steps/s" in line
+    assert "ETA 0:00:20" in line and line.endswith("eval -12.3")
+    assert "compiling" in progress.format_line(0, 100, None, "")
