@@ -1,5 +1,8 @@
-<!-- Copied unchanged from Gymnasium 1.4.0 (gymnasium/envs/mujoco/assets/half_cheetah.xml, MIT licence):
-     the reference model of HalfCheetah-v5 and MaMuJoCo HalfCheetah. MJX accepts it as is. -->
+<!-- Gymnasium 1.4.0 half_cheetah.xml (gymnasium/envs/mujoco/assets/half_cheetah.xml, MIT licence), the reference
+     model of HalfCheetah-v5 and MaMuJoCo HalfCheetah, with one change: the compiler's settotalmass="14" (deprecated
+     in MuJoCo 3.x, which logs a warning to MUJOCO_LOG.TXT on every load) is replaced by the equivalent default geom
+     density 660.884950077473 (= 1000 * 14 / unscaled mass), so masses and inertias equal the reference ones to
+     ~1e-15 relative (checked in tests/test_mamujoco_parity.py). MJX accepts it as is. -->
 <!-- Cheetah Model
 
     The state space is populated with joints in the order that they are
@@ -35,10 +38,10 @@
 
 -->
 <mujoco model="cheetah">
-  <compiler angle="radian" coordinate="local" inertiafromgeom="true" settotalmass="14"/>
+  <compiler angle="radian" coordinate="local" inertiafromgeom="true"/>
   <default>
     <joint armature=".1" damping=".01" limited="true" solimplimit="0 .8 .03" solreflimit=".02 1" stiffness="8"/>
-    <geom conaffinity="0" condim="3" contype="1" friction=".4 .1 .1" rgba="0.8 0.6 .4 1" solimp="0.0 0.8 0.01" solref="0.02 1"/>
+    <geom conaffinity="0" condim="3" contype="1" density="660.884950077473" friction=".4 .1 .1" rgba="0.8 0.6 .4 1" solimp="0.0 0.8 0.01" solref="0.02 1"/>
     <motor ctrllimited="true" ctrlrange="-1 1"/>
   </default>
   <size nstack="300000" nuser_geom="1"/>

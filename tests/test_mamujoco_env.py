@@ -1,0 +1,295 @@
+"""Behaviour of the MJX multi-agent MuJoCo envs: spec, options, rewards, termination, truncation, vmap.
+
+Rewards and terminations are checked by hand at placed states. Each env's jitted function is built once
+(module-level cache), since MJX compilation on CPU takes 10-35 s per env.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.mamujoco import envs as mamujoco_envs
+
+NAMES = ["halfcheetah_2x3", "halfcheetah_6x1", "hopper_3x1", "humanoid_17x1", "reacher4_2x1"]
+# name -> (obs_sizes (None: checked elsewhere), act_sizes, state_dim, episode_length, env dt)
+SPEC = {
+    "halfcheetah_2x3": ((12, 12), (3, 3), 17, 1000, 0.05),
+    "halfcheetah_6x1": ((9, 9, 8, 9, 9, 8), (1,) * 6, 17, 1000, 0.05),
+    "hopper_3x1": ((8, 9, 8), (1, 1, 1), 11, 1000, 0.008),
+    "humanoid_17x1": (None, (1,) * 17, 348, 1000, 0.015),
+    "reacher4_2x1": ((19, 19), (1, 1), 20, 50, 0.02),
+}
+
+
+@functools.cache
+def env(name: str, reward: str = "dense", **options):
+    return envs.make(name, reward, **options)
+
+
+@functools.cache
+def jitted(name: str, reward: str, method: str, vmapped: bool = False, **options):
+    fn = getattr(env(name, reward, **options), method)
+    return jax.jit(jax.vmap(fn) if vmapped else fn)
+
+
+# ----- spec and options -----
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("reward", ["dense", "sparse"])
+def test_make_builds_every_env_with_the_spec_sizes(name, reward):
+    e = env(name, reward)
+    obs_sizes, act_sizes, state_dim, episode_length, dt = SPEC[name]
+    assert e.name == name and e.reward_type == reward
+    if obs_sizes is not None:
+        assert e.obs_sizes == obs_sizes
+    assert e.act_sizes == act_sizes and e.n_agents == len(act_sizes)
+    assert e.state_dim == state_dim and e.episode_length == episode_length
+    assert math.isclose(e.dt, dt)
+    assert e.obs_index.shape == (e.n_agents, max(e.obs_sizes))
+    # every index points into the global state (JAX gathers would silently clamp an off-by-one)
+    for i, size in enumerate(e.obs_sizes):
+        assert np.all((e.obs_index[i, :size] >= 0) & (e.obs_index[i, :size] < e.state_dim))
+        assert np.all(e.obs_index[i, size:] == -1)
+
+
+def test_humanoid_agents_see_their_body_and_kinematic_neighbours():
+    e = env("humanoid_17x1")
+    sizes = dict(zip((part[0] for part in e.partition), e.obs_sizes, strict=True))
+    # own qpos, qvel, qfrc_actuator (3) + body cinert, cvel, cfrc_ext (22) + neighbour qpos + root 11
+    assert sizes["abdomen_x"] == 25 + 8 + 11  # abdomen_y, abdomen_z and the six hip joints
+    assert sizes["right_knee"] == 25 + 3 + 11  # the three right hip joints
+    assert sizes["right_elbow"] == 25 + 2 + 11  # the two right shoulder joints
+    assert sizes["right_hip_x"] == 25 + 4 + 11  # two other hip joints, abdomen_x, knee
+
+
+@pytest.mark.parametrize(
+    "name,options,match",
+    [
+        ("halfcheetah_2x3", {"episode_length": 0}, "episode_length=0"),
+        ("halfcheetah_6x1", {"forward_distance": -1.0}, "forward_distance=-1.0"),
+        ("hopper_3x1", {"healthy_z_range": (1.0, 0.5)}, r"healthy_z_range=\(1.0, 0.5\)"),
+        ("hopper_3x1", {"terminate_when_unhealthy": "yes"}, "terminate_when_unhealthy='yes'"),
+        ("humanoid_17x1", {"ctrl_cost_weight": -0.1}, "ctrl_cost_weight=-0.1"),
+        ("reacher4_2x1", {"touch_radius": 0.0}, "touch_radius=0.0"),
+        ("reacher4_2x1", {"target_radius": 0.5}, r"target_radius=0.5 must be a number in \(0.0, 0.21\]"),
+        ("reacher4_2x1", {"colour": "red"}, "unknown option"),
+    ],
+)
+def test_options_are_validated_eagerly(name, options, match):
+    with pytest.raises(ValueError, match=match):
+        envs.make(name, **options)
+
+
+def test_bad_reward_type_is_rejected_by_the_class_too():
+    with pytest.raises(ValueError, match="reward='shaped'"):
+        mamujoco_envs.Hopper3x1(reward="shaped")
+
+
+# ----- observations -----
+def random_state_args(e, n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    qpos = e.mj_model.qpos0 + rng.uniform(-0.5, 0.5, (n, e.mj_model.nq))
+    qvel = rng.normal(0.0, 5.0, (n, e.mj_model.nv))
+    return jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32)
+
+
+@functools.cache
+def observe_pair(name: str):
+    e = env(name)
+
+    def f(qpos, qvel, touched):
+        if name.startswith("reacher4"):
+            state = e.state_from(qpos, qvel, touched)
+        else:
+            state = e.state_from(qpos, qvel)
+        return e.observe(state), e.obs_from_global(e.global_state(state))
+
+    return jax.jit(jax.vmap(f))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_obs_from_global_equals_observe_at_random_states(name):
+    e = env(name)
+    qpos, qvel = random_state_args(e, 5, seed=0)
+    touched = jax.random.bernoulli(jax.random.PRNGKey(0), 0.5, (5, 4))
+    observed, rebuilt = observe_pair(name)(qpos, qvel, touched)
+    assert observed.shape == (5, e.n_agents, e.obs_dim)
+    np.testing.assert_array_equal(np.asarray(observed), np.asarray(rebuilt))
+    assert np.all(np.isfinite(np.asarray(observed)))
+
+
+@pytest.mark.parametrize("name,qvel_dist", [("halfcheetah_2x3", "normal"), ("hopper_3x1", "uniform")])
+def test_reset_noise_follows_gymnasium_v5(name, qvel_dist):
+    e = env(name)
+    keys = jax.random.split(jax.random.PRNGKey(1), 2000)
+    states = jitted(name, "dense", "reset_state", True)(keys)
+    s = e.reset_noise_scale
+    qpos_noise = np.asarray(states.data.qpos) - e.mj_model.qpos0
+    qvel = np.asarray(states.data.qvel)
+    assert np.all(np.abs(qpos_noise) <= s + 1e-6) and math.isclose(
+        qpos_noise.std(), s / math.sqrt(3), rel_tol=0.05
+    )
+    if qvel_dist == "normal":  # half_cheetah_v5: s * N(0, 1)
+        assert math.isclose(qvel.std(), s, rel_tol=0.05) and np.abs(qvel).max() > s
+    else:
+        assert np.all(np.abs(qvel) <= s + 1e-6)
+    assert np.all(np.asarray(states.step) == 0)
+    np.testing.assert_allclose(np.asarray(states.x_init), np.asarray(states.data.qpos[:, 0]))
+
+
+# ----- rewards, termination, truncation -----
+def test_halfcheetah_dense_reward_truncation_autoreset_and_vmap():
+    e = env("halfcheetah_2x3", episode_length=3)
+    reset = jitted("halfcheetah_2x3", "dense", "reset", True, episode_length=3)
+    step = jitted("halfcheetah_2x3", "dense", "step", True, episode_length=3)
+    batch = 2
+    state, ts = reset(jax.random.split(jax.random.PRNGKey(2), batch))
+    actions = jnp.stack([jnp.full((2, 3), 0.5), jnp.full((2, 3), -0.25)])
+    ctrl_cost = 0.1 * np.sum(np.square(np.asarray(actions)), axis=(1, 2))
+    for t in range(1, 5):
+        x_before = np.asarray(state.data.qpos[:, 0])
+        state, ts = step(state, actions, jax.random.split(jax.random.PRNGKey(10 + t), batch))
+        x_after = np.asarray(ts.info["x_position"])
+        np.testing.assert_allclose(
+            np.asarray(ts.reward), (x_after - x_before) / 0.05 - ctrl_cost, rtol=1e-4, atol=1e-4
+        )
+        assert not np.any(ts.terminal)
+        truncated = t == 3
+        assert np.all(np.asarray(ts.truncated) == truncated)
+        assert np.all(np.asarray(state.step) == (0 if truncated else t % 3))
+        if truncated:  # auto-reset: obs of the new episode, final_obs of the reached state
+            assert not np.allclose(np.asarray(ts.obs), np.asarray(ts.final_obs))
+            np.testing.assert_allclose(
+                np.asarray(ts.global_state), np.asarray(jax.vmap(e.global_state)(state))
+            )
+        else:
+            np.testing.assert_array_equal(np.asarray(ts.obs), np.asarray(ts.final_obs))
+
+
+def test_halfcheetah_sparse_reward_is_one_beyond_forward_distance():
+    e = env("halfcheetah_2x3", "sparse")
+    step = jitted("halfcheetah_2x3", "sparse", "step_state")
+    actions = jnp.full((2, 3), 0.5)
+    ctrl_cost = 0.1 * 6 * 0.25
+    for x, x_init, expected in [
+        (15.5, 0.0, 1.0 - ctrl_cost),
+        (14.5, 0.0, -ctrl_cost),
+        (15.5, 0.6, -ctrl_cost),
+    ]:
+        qpos = np.array(e.mj_model.qpos0, np.float32)
+        qpos[0] = x
+        state = jitted("halfcheetah_2x3", "sparse", "state_from")(
+            qpos, np.zeros(e.mj_model.nv, np.float32), x_init
+        )
+        next_state, reward, terminal = step(state, actions)
+        assert math.isclose(float(reward), expected, abs_tol=1e-6), (x, x_init, float(reward))
+        assert not bool(terminal) and int(next_state.step) == 1
+        progress = float(next_state.data.qpos[0]) - x_init
+        assert math.isclose(float(e.info(next_state)["x_progress"]), progress, abs_tol=1e-5)
+
+
+def placed_hopper(e, z=None, angle=None, x_velocity=0.0):
+    qpos = np.array(e.mj_model.qpos0, np.float32)
+    if z is not None:
+        qpos[1] = z
+    if angle is not None:
+        qpos[2] = angle
+    qvel = np.zeros(e.mj_model.nv, np.float32)
+    qvel[0] = x_velocity
+    return jitted("hopper_3x1", "dense", "state_from")(qpos, qvel)
+
+
+def test_hopper_terminates_when_unhealthy():
+    e = env("hopper_3x1")
+    step = jitted("hopper_3x1", "dense", "step")
+    actions = jnp.full((3, 1), 0.5)
+    key = jax.random.PRNGKey(3)
+    # healthy: forward velocity + 1 - 1e-3 sum a^2, episode goes on
+    state = placed_hopper(e)
+    next_state, ts = step(state, actions, key)
+    assert not bool(ts.terminal) and int(next_state.step) == 1
+    velocity = (float(ts.info["x_position"]) - float(state.data.qpos[0])) / 0.008
+    assert math.isclose(float(ts.reward), velocity + 1.0 - 1e-3 * 3 * 0.25, rel_tol=1e-4, abs_tol=1e-4)
+    # unhealthy z (<= 0.7), angle (|.| >= 0.2), state beyond 100: terminal, no healthy reward, auto-reset
+    for unhealthy in (
+        placed_hopper(e, z=0.6),
+        placed_hopper(e, angle=0.3),
+        placed_hopper(e, x_velocity=150.0),
+    ):
+        next_state, ts = step(unhealthy, actions, key)
+        assert bool(ts.terminal) and not bool(ts.truncated) and int(next_state.step) == 0
+        velocity = (float(ts.info["x_position"]) - float(unhealthy.data.qpos[0])) / 0.008
+        assert math.isclose(float(ts.reward), velocity - 1e-3 * 3 * 0.25, rel_tol=1e-4, abs_tol=1e-3)
+
+
+def placed_humanoid(e, z, lying=False):
+    qpos = np.array(e.mj_model.qpos0, np.float32)
+    qpos[2] = z
+    if lying:  # rotated 90 degrees about y: the feet (the only colliding geoms) stay clear of the floor
+        qpos[3:7] = [math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]
+    return jitted("humanoid_17x1", "dense", "state_from")(qpos, np.zeros(e.mj_model.nv, np.float32))
+
+
+def test_humanoid_terminates_when_torso_z_leaves_1_2():
+    e = env("humanoid_17x1")
+    step = jitted("humanoid_17x1", "dense", "step")
+    actions = jnp.full((17, 1), 0.5)  # ctrl = 0.4 * 0.5 through ctrlrange [-0.4, 0.4]
+    key = jax.random.PRNGKey(4)
+    state = placed_humanoid(e, 1.4)
+    next_state, ts = step(state, actions, key)
+    assert not bool(ts.terminal) and int(next_state.step) == 1
+    com_velocity = (e.forward_position(next_state.data) - e.forward_position(state.data)) / 0.015
+    expected = 1.25 * com_velocity + 5.0 - 0.1 * 17 * 0.2**2 - e.extra_cost(next_state.data)
+    assert math.isclose(float(ts.reward), float(expected), rel_tol=1e-4, abs_tol=1e-4)
+    for z, lying in ((2.1, False), (0.5, True)):
+        next_state, ts = step(placed_humanoid(e, z, lying), actions, key)
+        assert bool(ts.terminal) and not bool(ts.truncated) and int(next_state.step) == 0, z
+
+
+# ----- Reacher4 -----
+def arm_angles_reaching(e, point):
+    """Two-link inverse kinematics (link lengths read from the model) putting the fingertip on `point`."""
+    model = e.mj_model
+    l0 = float(model.body_pos[model.body("body1").id][0])
+    l1 = float(model.body_pos[model.body("fingertip").id][0])
+    r2 = float(np.dot(point, point))
+    q1 = math.acos((r2 - l0**2 - l1**2) / (2 * l0 * l1))
+    q0 = math.atan2(point[1], point[0]) - math.atan2(l1 * math.sin(q1), l0 + l1 * math.cos(q1))
+    return np.array([q0, q1], np.float32)
+
+
+def test_reacher4_coverage_and_sparse_bonus_once():
+    e = env("reacher4_2x1", "sparse")
+    step = jitted("reacher4_2x1", "sparse", "step_state")
+    place = jitted("reacher4_2x1", "sparse", "state_from")
+    info = jitted("reacher4_2x1", "sparse", "info")
+    zero_actions = jnp.zeros((2, 1))
+    zero_qvel = np.zeros(2, np.float32)
+    state = jitted("reacher4_2x1", "sparse", "reset_state")(jax.random.PRNGKey(5))
+    assert float(info(state)["coverage"]) == 0.0
+    # away from every target: nothing touched, no reward
+    state, reward, terminal = step(state, zero_actions)
+    assert float(info(state)["coverage"]) == 0.0 and float(reward) == 0.0 and not bool(terminal)
+    rewards = []
+    for k, target in enumerate([*e.targets, e.targets[0]]):
+        placed = place(arm_angles_reaching(e, target), zero_qvel, state.touched)
+        assert float(info(placed)["min_target_distance"]) < 1e-5
+        state, reward, _ = step(placed, zero_actions)  # still, so the tip stays on the target
+        rewards.append(float(reward))
+        reached = info(state)
+        assert float(reached["coverage"]) == min(k + 1, 4) / 4
+        assert int(reached["targets_touched"]) == min(k + 1, 4)
+    assert rewards == [0.0, 0.0, 0.0, 50.0, 0.0]
+
+
+def test_reacher4_targets_sit_at_radius_and_angles_of_the_spec():
+    e = env("reacher4_2x1")
+    np.testing.assert_allclose(np.linalg.norm(e.targets, axis=-1), 0.15, rtol=1e-6)
+    angles = np.rad2deg(np.arctan2(e.targets[:, 1], e.targets[:, 0])) % 360
+    np.testing.assert_allclose(angles, [45, 135, 225, 315], atol=1e-4)
