@@ -147,7 +147,7 @@ def eval_curve(rows: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray, np.n
 
 
 def point_label(sweep_keys: tuple[str, ...], point: tuple) -> str:
-    return ", ".join(f"{k}={v:g}" for k, v in zip(sweep_keys, point, strict=True)) or "all seeds"
+    return ", ".join(f"{k}={v:g}" for k, v in zip(sweep_keys, point, strict=True))
 
 
 def summarize(rows: list[dict[str, Any]], sweep_keys: tuple[str, ...]) -> dict[str, Any]:
@@ -195,7 +195,8 @@ def plot_curve(rows: list[dict[str, Any]], sweep_keys: tuple[str, ...], path: Pa
     for point, group in group_by_point(rows, sweep_keys).items():
         steps, means, stds = eval_curve(group)
         n_seeds = len({r["seed"] for r in group})
-        (line,) = ax.plot(steps, means, label=f"{point_label(sweep_keys, point)} ({n_seeds} seeds)")
+        label = ", ".join(filter(None, [point_label(sweep_keys, point), f"mean +- std over {n_seeds} seeds"]))
+        (line,) = ax.plot(steps, means, label=label)
         ax.fill_between(steps, means - stds, means + stds, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("env steps (per seed)")
     ax.set_ylabel("eval return")

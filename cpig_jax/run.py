@@ -464,9 +464,10 @@ def finish(plan: Plan, rows: list[dict[str, Any]]) -> None:
     title = f"{spec.config.env} ({spec.config.reward}), {spec.config.algo}"
     outputs.plot_curve(rows, spec.sweep_keys, plan.out / "curve.png", title)
     for entry in summary["points"]:
-        label = outputs.point_label(spec.sweep_keys, tuple(entry[k] for k in spec.sweep_keys))
+        point = outputs.point_label(spec.sweep_keys, tuple(entry[k] for k in spec.sweep_keys))
+        label = ", ".join(filter(None, [point, f"{len(entry['seeds'])} seeds"]))
         print(
-            f"final eval return at step {entry['final_step']} ({label}, {len(entry['seeds'])} seeds): "
+            f"eval return at step {entry['final_step']} ({label}): "
             f"{entry['final_eval_return_mean']} +- {entry['final_eval_return_std']}"
         )
     print(f"outputs in {plan.out}", flush=True)

@@ -21,7 +21,7 @@ import pytest
 
 from cpig_jax import checkpoint, cli_config, outputs, progress
 from cpig_jax.config import ConfigError
-from cpig_jax.run import first_non_finite, main
+from cpig_jax.run import StopSignals, first_non_finite, main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -353,3 +353,13 @@ def test_progress_line():
     assert "3000/20000 env steps" in line and "15%" in line and "850 steps/s" in line
     assert "ETA 0:00:20" in line and line.endswith("eval -12.3")
     assert "compiling" in progress.format_line(0, 100, None, "")
+
+
+def test_stop_signals_record_the_first_signal_and_restore_the_handlers():
+    before = signal.getsignal(signal.SIGTERM)
+    with StopSignals() as stop:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.01)  # the handler runs between bytecodes of the main thread
+        assert stop.signum == signal.SIGTERM
+        assert signal.getsignal(signal.SIGTERM) == before  # a second signal gets the default behaviour
+    assert signal.getsignal(signal.SIGTERM) == before and 128 + stop.signum == 143
