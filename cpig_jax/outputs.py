@@ -114,15 +114,21 @@ class MetricsCSV:
 
 
 def read_rows(path: Path) -> tuple[list[str], list[dict[str, Any]]]:
-    """Header and rows of a metrics.csv, numbers parsed (step and seed as int, the rest as float)."""
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, [])
-        rows = [
-            {c: (int(v) if c in FIRST_COLUMNS else float(v)) for c, v in zip(header, values, strict=True)}
-            for values in reader
-            if values
-        ]
+    """Header and rows of a metrics.csv, numbers parsed (step and seed as int, the rest as float).
+
+    A last line without its newline (a write cut short by a crash) is dropped: it is after the latest
+    checkpoint, since rows are written before the checkpoint that covers them.
+    """
+    text = path.read_text()
+    if not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    reader = csv.reader(io.StringIO(text))
+    header = next(reader, [])
+    rows = [
+        {c: (int(v) if c in FIRST_COLUMNS else float(v)) for c, v in zip(header, values, strict=True)}
+        for values in reader
+        if values
+    ]
     return header, rows
 
 

@@ -265,9 +265,11 @@ class StopSignals:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
         name = signal.Signals(signum).name
-        sys.stderr.write(
-            f"\n{name}: finishing the current chunk, then saving a checkpoint (again to abort)\n"
-        )
+        message = f"\n{name}: finishing the current chunk, then saving a checkpoint (again to abort)\n"
+        try:  # os.write, not sys.stderr: the handler may run while the progress bar is mid-write to it
+            os.write(sys.stderr.fileno(), message.encode())
+        except (OSError, ValueError):
+            pass
 
     def __enter__(self) -> StopSignals:
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -395,62 +397,67 @@ def eval_text(rows: list[dict[str, Any]], sweep_keys: tuple[str, ...]) -> str:
     return f"best eval {means[point]:.3g} ({outputs.point_label(sweep_keys, point)})"
 
 
+class ChunkLog:
+    """metrics.csv rows, the progress bar and the run's clock (wall_time sums over resumes)."""
+
+    def __init__(self, plan: Plan, start: dict):
+        self.plan, self.first_chunk = plan, start["chunk"]
+        self.rows, self.wall0, self.t0 = list(start["rows"]), start["wall"], time.monotonic()
+        self.writer = (
+            outputs.MetricsCSV(plan.out / "metrics.csv", start["header"]) if start["header"] else None
+        )
+        self.progress = Progress(plan.spec.config.n_chunks * plan.spec.config.eval_every)
+
+    def record(self, chunk: int, metrics: dict[str, np.ndarray]) -> tuple[int, float]:
+        """Append the chunk's rows (fsynced) and update the bar; returns (env step, wall time)."""
+        spec, cfg = self.plan.spec, self.plan.spec.config
+        wall = self.wall0 + time.monotonic() - self.t0
+        new_rows = outputs.chunk_rows(metrics, spec.runs, wall)
+        if self.writer is None:
+            header = outputs.columns(spec.sweep_keys, list(metrics))
+            self.writer = outputs.MetricsCSV(self.plan.out / "metrics.csv", header)
+        self.writer.append(new_rows)
+        self.rows += new_rows
+        step = int(metrics["env_steps"][0])
+        compiled = chunk in (self.first_chunk, cfg.warmup_chunks)  # the first warm-up / learning chunk here
+        last = chunk == cfg.n_chunks - 1
+        self.progress.update(step, eval_text(new_rows, spec.sweep_keys), force=last, compiled=compiled)
+        return step, wall
+
+
 def train(plan: Plan, trainer: Any, start: dict, stop: StopSignals) -> int:
     """The chunk loop; returns the exit status."""
-    spec, cfg = plan.spec, plan.spec.config
-    runs, ckpt_dir = spec.runs, plan.out / "checkpoints"
+    spec, cfg, ckpt_dir = plan.spec, plan.spec.config, plan.out / "checkpoints"
     every_chunks = max(1, math.ceil(plan.checkpoint_every / cfg.eval_every))
-    state, rows, header, wall0 = start["state"], start["rows"], start["header"], start["wall"]
     # Restored arrays are committed to a device and a fresh state is not; committing both the same way
     # gives a resumed run the very program (and persistent-cache entry) that the uninterrupted one ran.
-    state = jax.device_put(state, jax.devices()[0])
-    writer = outputs.MetricsCSV(plan.out / "metrics.csv", header) if header else None
-    identity, progress, t0 = identity_of(spec), Progress(cfg.n_chunks * cfg.eval_every), time.monotonic()
-    last_ckpt = checkpoint.latest(ckpt_dir)
+    state = jax.device_put(start["state"], jax.devices()[0])
+    log, identity, last_ckpt = ChunkLog(plan, start), identity_of(spec), checkpoint.latest(ckpt_dir)
     for chunk in range(start["chunk"], cfg.n_chunks):
         state, metrics = trainer.train_chunk_batch(state, chunk >= cfg.warmup_chunks)
         metrics = jax.device_get(metrics)
-        params_finite = np.asarray(_params_finite(state.learner))
-        wall = wall0 + time.monotonic() - t0
-        new_rows = outputs.chunk_rows(metrics, runs, wall)
-        if writer is None:
-            writer = outputs.MetricsCSV(
-                plan.out / "metrics.csv", outputs.columns(spec.sweep_keys, list(metrics))
-            )
-        writer.append(new_rows)
-        rows += new_rows
-        step = int(metrics["env_steps"][0])
-        compiled = chunk in (
-            start["chunk"],
-            cfg.warmup_chunks,
-        )  # first warm-up / learning chunk of this process
-        text = eval_text(new_rows, spec.sweep_keys)
-        progress.update(step, text, force=chunk == cfg.n_chunks - 1, compiled=compiled)
-        bad = first_non_finite(metrics, params_finite)
+        step, wall = log.record(chunk, metrics)
+        bad = first_non_finite(metrics, np.asarray(_params_finite(state.learner)))
         if bad:
-            progress.close()
+            log.progress.close()
             name, run, value = bad
             kept = f"last good checkpoint: {last_ckpt}" if last_ckpt else "no checkpoint was saved yet"
             sys.stderr.write(
-                f"non-finite {name} ({value}) in run {run_label(*runs[run])} at env step {step}; "
+                f"non-finite {name} ({value}) in run {run_label(*spec.runs[run])} at env step {step}; "
                 f"stopped without saving this state; {kept}\n"
             )
             return 1
         if chunk == cfg.n_chunks - 1 or (chunk + 1) % every_chunks == 0 or stop.signum:
-            last_ckpt = checkpoint.save(
-                ckpt_dir, step, state, identity, {"wall_time": wall, "chunk": chunk + 1}
-            )
+            extra = {"wall_time": wall, "chunk": chunk + 1}
+            last_ckpt = checkpoint.save(ckpt_dir, step, state, identity, extra)
         if stop.signum:
-            progress.close()
-            finish(plan, rows)
-            print(
-                f"stopped at env step {step}; checkpoint {last_ckpt}; continue with: "
-                f"python -m cpig_jax.run --resume {plan.out}",
-                flush=True,
-            )
+            log.progress.close()
+            finish(plan, log.rows)
+            resume = f"python -m cpig_jax.run --resume {plan.out}"
+            print(f"stopped at env step {step}; checkpoint {last_ckpt}; continue with: {resume}", flush=True)
             return 128 + stop.signum
-    progress.close()
-    finish(plan, rows)
+    log.progress.close()
+    finish(plan, log.rows)
     return 0
 
 
@@ -491,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 0
             return train(plan, trainer, start, stop)
     except (ConfigError, UsageError, CheckpointError) as err:
-        sys.stderr.write(f"cpig_jax.run: error: {err}\n")
+        sys.stderr.write(f"cpig_jax.run: error: {' '.join(str(err).split())}\n")  # always one line
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("cpig_jax.run: aborted; the last complete checkpoint (if any) is unchanged\n")

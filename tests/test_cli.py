@@ -338,6 +338,23 @@ def test_columns_rows_and_summary():
     assert text.splitlines()[1] == "100,0,0.1,1.5,1.0,0.0,1.0,1.0"
 
 
+def test_metrics_csv_round_trips_bit_exactly_and_drops_a_cut_short_line(tmp_path):
+    header = outputs.columns((), ["eval_return", "eval_return_std", "env_steps"])
+    metrics = {
+        "env_steps": np.full(2, 100),
+        "eval_return": np.float32([1 / 3, -2e-9]),
+        "eval_return_std": np.ones(2),
+    }
+    rows = outputs.chunk_rows(metrics, [({}, 7), ({}, 8)], wall_time=0.5)
+    writer = outputs.MetricsCSV(tmp_path / "metrics.csv", header)
+    writer.append(rows)
+    with open(tmp_path / "metrics.csv", "a") as f:
+        f.write("200,7,0.9,-1.2")  # a crash mid-write
+    read_header, read = outputs.read_rows(tmp_path / "metrics.csv")
+    assert read_header == header and read == rows
+    assert np.float32(read[0]["eval_return"]) == np.float32(1 / 3)
+
+
 def test_first_non_finite_names_losses_first_and_skips_train_metrics():
     metrics = {"eval_return": np.float32([1, np.nan]), "critic_loss": np.float32([np.inf, 0]),
                "train_return": np.float32([np.nan, np.nan]), "env_steps": np.int32([5, 5])}  # fmt: skip
