@@ -307,11 +307,9 @@ def prepare(plan: Plan) -> tuple[Any, Any, Any, dict]:
     device = jax.devices()[0]
     per_run, (budget, how) = trainer.buffer_bytes_per_seed, memory_budget(device)
     need = per_run * len(runs)
-    print(
-        f"replay buffers: {len(runs)} runs x {outputs.human_bytes(per_run)} = {outputs.human_bytes(need)} "
-        f"on {describe_device(device)}",
-        flush=True,
-    )
+    sizes = f"{len(runs)} runs x {outputs.human_bytes(per_run)} = {outputs.human_bytes(need)}"
+    buffers = f"replay buffers: {sizes}" if per_run else "no replay buffer (on-policy)"
+    print(f"{buffers} on {describe_device(device)}", flush=True)
     if budget is not None and need > budget:
         raise UsageError(
             f"buffer_size={cfg.buffer_size}: the replay buffers need {outputs.human_bytes(need)} for "
