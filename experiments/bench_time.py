@@ -54,7 +54,12 @@ def iteration_rows(env_names, algos, seeds, iters, repeats, smoke):
     rows = []
     for env in env_names:
         for algo in algos:
-            overrides = {"buffer_size": 100_000, **(SMOKE if smoke else {}), "eval_episodes": 1}
+            # Issue 7 times every algorithm at batch 256 (HATD3's HARL default would be 1000).
+            overrides = {"buffer_size": 100_000, "batch_size": 256, **(SMOKE if smoke else {}), "eval_episodes": 1}
+            if env not in ("navigation", "reference") and not smoke:
+                # The subtracted evaluation runs whole episodes: 200-step episodes keep it short. The
+                # per-iteration cost does not depend on the episode length (auto-reset runs every step).
+                overrides["env_options"] = (("episode_length", 200),)
             config = validate(paper_config(
                 env, algo=algo, n_envs=1, updates_per_step=1, eval_every=iters,
                 warmup_steps=max(iters, overrides.get("batch_size", 256)), total_steps=10 * iters, **overrides,
