@@ -14,8 +14,13 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -e ".[dev]"
 	touch $(STAMP)
 
+# A short default run (about 2 minutes on 2 CPU cores): CPIG on dense Navigation, 2 seeds, small networks.
+RUN_ARGS ?= --env navigation --steps 20000 --seeds 2 --set warmup_steps=5000 --set updates_per_step=2 \
+	--set batch_size=128 --set buffer_size=100000 --set actor_hidden=64 --set critic_hidden=64,64 \
+	--set code_dim=16 --set encoder_hidden=64 --set decoder_hidden=64,64
+
 run: $(STAMP)
-	JAX_PLATFORMS=$${JAX_PLATFORMS:-cpu} $(BIN)/python -m cpig_jax.run --env navigation --steps 20000 --seeds 2
+	JAX_PLATFORMS=$${JAX_PLATFORMS:-cpu} $(BIN)/python -m cpig_jax.run $(RUN_ARGS)
 
 test: $(STAMP)
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q tests
