@@ -110,17 +110,16 @@ def ddpm_sample(
         noise_std=np.sqrt(beta * (1.0 - abar[i - 1]) / (1.0 - abar[i])),  # 0 at i = 1 (abar_0 = 1)
     )
     coefs = {k: jnp.asarray(v, jnp.float32) for k, v in coefs.items()}
-    init_key, step_key = jax.random.split(key)
+    noise = jax.random.normal(key, (n + 1,) + shape)  # one RNG call: x_N, then each step's noise
 
     def step(x, inputs):
-        c, k = inputs
+        c, z = inputs
         x0 = predict_x0(x, eps_fn(x, jnp.full(shape[:-1], c["t"])), c["sqrt_abar"], c["sqrt_one_minus"])
         if clip_denoised:
             x0 = jnp.clip(x0, -1.0, 1.0)
-        x = c["coef_x0"] * x0 + c["coef_xt"] * x + c["noise_std"] * jax.random.normal(k, shape)
-        return x, None
+        return c["coef_x0"] * x0 + c["coef_xt"] * x + c["noise_std"] * z, None
 
-    x, _ = jax.lax.scan(step, jax.random.normal(init_key, shape), (coefs, jax.random.split(step_key, n)))
+    x, _ = jax.lax.scan(step, noise[0], (coefs, noise[1:]))
     return jnp.clip(x, -1.0, 1.0)
 
 

@@ -23,7 +23,10 @@ from cpig_jax.algos.base import Algorithm, Trajectory, adam
 from cpig_jax.config import Config, HParams
 from envs.core import MultiAgentEnv
 
-METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "policy_std", "value_mean")
+METRICS = (
+    "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "policy_std", "value_mean",
+    "return_mean", "return_std",
+)  # fmt: skip
 STD_SCALE = 0.5  # HARL's std_y_coef: std = STD_SCALE * sigmoid(w), at most 0.5 in the [-1, 1] action box
 VALUE_NORM_BETA = 0.99999  # MAPPO ValueNorm's EMA rate (with debiasing, close to a running average)
 VALUE_NORM_MIN_VAR = 1e-2  # MAPPO ValueNorm's variance floor
@@ -163,7 +166,7 @@ class Samples:
     actions: jax.Array  # [N, n_agents, act_dim]
     old_log_prob: jax.Array  # [N, n_agents]
     advantage: jax.Array  # [N], normalised
-    old_value: jax.Array  # [N], critic output at collection (normalised units)
+    old_value: jax.Array  # [N], value at collection, in the units of `target`
     target: jax.Array  # [N], return target (normalised units)
 
 
@@ -211,20 +214,21 @@ def make_mappo(config: Config, env: MultiAgentEnv) -> Algorithm:
             gaussian_log_prob(jnp.swapaxes(actions, 0, 1), mean, std, action_mask[:, None]), 0, 1
         )
 
-    def prepare(learner: MAPPOLearner, traj: Trajectory, hp: HParams) -> tuple[MAPPOLearner, Samples]:
+    def prepare(learner: MAPPOLearner, traj: Trajectory, hp: HParams) -> tuple[MAPPOLearner, Samples, dict]:
         """GAE on the rollout (values denormalised), ValueNorm update, normalised targets and advantages."""
-        old_value = critic_net.apply(learner.critic, traj.global_state)  # [T, E]
+        old_value = denormalize(learner, critic_net.apply(learner.critic, traj.global_state))  # [T, E]
         next_value = denormalize(learner, critic_net.apply(learner.critic, traj.next_global_state))
         done = jnp.logical_or(traj.terminal, traj.truncated)
         advantage = gae_advantages(
-            traj.reward, denormalize(learner, old_value), next_value, traj.terminal, done, hp.gamma,
-            config.mappo_gae_lambda,
-        )  # fmt: skip
-        returns = advantage + denormalize(learner, old_value)
+            traj.reward, old_value, next_value, traj.terminal, done, hp.gamma, config.mappo_gae_lambda
+        )
+        returns = advantage + old_value
         if config.mappo_value_norm:
             learner = learner.replace(value_norm=value_norm_update(learner.value_norm, returns))
             mean, std = value_norm_stats(learner.value_norm)
-            target = (returns - mean) / std
+            # Targets AND the clipping centre in the updated normaliser's units: MAPPO's code centres the
+            # clip on the output under the previous statistics, a lag that let the values run away here.
+            target, old_value = (returns - mean) / std, (old_value - mean) / std
         else:
             target = returns
         flat = lambda x: x.reshape((n_samples,) + x.shape[2:])
@@ -236,7 +240,7 @@ def make_mappo(config: Config, env: MultiAgentEnv) -> Algorithm:
             old_log_prob=log_probs(learner.actor, obs, actions), advantage=advantage,
             old_value=flat(old_value), target=flat(target),
         )  # fmt: skip
-        return learner, samples
+        return learner, samples, {"return_mean": jnp.mean(returns), "return_std": jnp.std(returns)}
 
     def minibatch_update(learner: MAPPOLearner, mb: Samples, hp: HParams):
         def actor_loss_fn(actor):
@@ -279,7 +283,7 @@ def make_mappo(config: Config, env: MultiAgentEnv) -> Algorithm:
         return learner, {**stats, "value_loss": value_loss, "value_mean": value_mean}
 
     def update_rollout(learner: MAPPOLearner, traj: Trajectory, key: jax.Array, hp: HParams):
-        learner, samples = prepare(learner, traj, hp)
+        learner, samples, return_stats = prepare(learner, traj, hp)
 
         def epoch(learner, k):
             order = jax.random.permutation(k, n_samples).reshape(config.mappo_minibatches, batch)
@@ -287,7 +291,7 @@ def make_mappo(config: Config, env: MultiAgentEnv) -> Algorithm:
             return jax.lax.scan(lambda lr, mb: minibatch_update(lr, mb, hp), learner, minibatches)
 
         learner, metrics = jax.lax.scan(epoch, learner, jax.random.split(key, config.mappo_epochs))
-        return learner, jax.tree.map(jnp.mean, metrics)
+        return learner, {**jax.tree.map(jnp.mean, metrics), **return_stats}
 
     def update(learner, batch, key, hp):
         raise NotImplementedError("MAPPO is on-policy: the trainer calls update_rollout")
