@@ -153,7 +153,9 @@ def make_replay_buffer(env: MultiAgentEnv, buffer_size: int, n_envs: int, histor
         final_obs = buf.final_obs
         if store_obs:
             keep = buf.final_obs[side_row, rows]
-            final_obs = final_obs.at[side_row, rows].set(jnp.where(truncated[:, None, None], timestep.final_obs, keep))
+            final_obs = final_obs.at[side_row, rows].set(
+                jnp.where(truncated[:, None, None], timestep.final_obs, keep)
+            )
         buf = buf.replace(
             global_state=buf.global_state.at[h].set(global_state),
             obs=buf.obs.at[h].set(obs) if store_obs else buf.obs,
@@ -201,7 +203,9 @@ def make_replay_buffer(env: MultiAgentEnv, buffer_size: int, n_envs: int, histor
         states = states.at[:, -1].set(next_state)
         obs = observations(states, buf.obs[slots, col[:, None]])  # [B, h+1, n_agents, obs_dim]
         if store_obs:
-            obs = obs.at[:, -1].set(jnp.where(truncated[:, None, None], buf.final_obs[final_row, col], obs[:, -1]))
+            obs = obs.at[:, -1].set(
+                jnp.where(truncated[:, None, None], buf.final_obs[final_row, col], obs[:, -1])
+            )
         valid = (-offsets)[None, :] <= buf.t_in_episode[t, col][:, None]  # same episode as t
         obs = jnp.where(valid[:, :, None, None], obs, 0.0)
         return states, jnp.swapaxes(obs, 1, 2)

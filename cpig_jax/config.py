@@ -29,14 +29,20 @@ class Config:
     env: str = "navigation"  # registered env name (envs.registered())
     reward: str = "dense"  # "dense" | "sparse"
     algo: str = "cpig"  # one of ALGOS
-    env_options: tuple[tuple[str, Any], ...] = ()  # extra keyword options for envs.make, as (key, value) pairs
+    env_options: tuple[
+        tuple[str, Any], ...
+    ] = ()  # extra keyword options for envs.make, as (key, value) pairs
     seed: int = 0  # first seed; seeds are seed, seed+1, ..., seed+n_seeds-1
     n_seeds: int = 1  # seeds run side by side in one vmapped program
     # --- loop (counts are env steps per seed) ---
     total_steps: int = 2_000_000  # env steps per seed
     n_envs: int = 10  # parallel training envs per seed; one iteration steps each once
-    updates_per_step: int = 10  # gradient updates per iteration (n_envs keeps Algorithm 1's 1 update per env step)
-    warmup_steps: int = 10_000  # random actions, no updates, until this many env steps (rounded up to a chunk)
+    updates_per_step: int = (
+        10  # gradient updates per iteration (n_envs keeps Algorithm 1's 1 update per env step)
+    )
+    warmup_steps: int = (
+        10_000  # random actions, no updates, until this many env steps (rounded up to a chunk)
+    )
     eval_every: int = 1_000  # env steps between evaluations; one jitted chunk per evaluation
     eval_episodes: int = 20  # evaluation episodes (run in parallel), mask on, no exploration noise
     # --- replay ---
@@ -136,9 +142,19 @@ class Config:
 
 
 SWEEPABLE = (
-    "actor_lr", "critic_lr", "intention_lr", "gamma", "tau", "policy_ema_decay", "eta", "alpha", "beta",
-    "vq_decay", "mask_keep_prob", "exploration_noise",
-)  # fmt: skip
+    "actor_lr",
+    "critic_lr",
+    "intention_lr",
+    "gamma",
+    "tau",
+    "policy_ema_decay",
+    "eta",
+    "alpha",
+    "beta",
+    "vq_decay",
+    "mask_keep_prob",
+    "exploration_noise",
+)
 
 
 @struct.dataclass
@@ -204,13 +220,31 @@ def validate(config: Config) -> Config:
     if config.algo not in ALGOS:
         raise ConfigError(f"algo={config.algo!r}: allowed: {', '.join(ALGOS)}")
     _positive_int(
-        config, "n_seeds", "total_steps", "n_envs", "updates_per_step", "eval_every", "eval_episodes",
-        "buffer_size", "batch_size", "history_len", "actor_hidden", "actor_layers", "code_dim", "n_codes",
-        "encoder_hidden", "n_boundaries", "sample_steps",
-    )  # fmt: skip
+        config,
+        "n_seeds",
+        "total_steps",
+        "n_envs",
+        "updates_per_step",
+        "eval_every",
+        "eval_episodes",
+        "buffer_size",
+        "batch_size",
+        "history_len",
+        "actor_hidden",
+        "actor_layers",
+        "code_dim",
+        "n_codes",
+        "encoder_hidden",
+        "n_boundaries",
+        "sample_steps",
+    )
     if isinstance(config.seed, bool) or not isinstance(config.seed, int) or config.seed < 0:
         raise ConfigError(f"seed={config.seed!r}: must be an integer >= 0")
-    if isinstance(config.warmup_steps, bool) or not isinstance(config.warmup_steps, int) or config.warmup_steps < 0:
+    if (
+        isinstance(config.warmup_steps, bool)
+        or not isinstance(config.warmup_steps, int)
+        or config.warmup_steps < 0
+    ):
         raise ConfigError(f"warmup_steps={config.warmup_steps!r}: must be an integer >= 0")
     if config.eval_every % config.n_envs:
         raise ConfigError(
@@ -220,7 +254,9 @@ def validate(config: Config) -> Config:
     if config.n_boundaries < 2:
         raise ConfigError(f"n_boundaries={config.n_boundaries}: must be >= 2")
     if config.sample_steps > config.n_boundaries - 1:
-        raise ConfigError(f"sample_steps={config.sample_steps}: must be <= n_boundaries - 1 = {config.n_boundaries - 1}")
+        raise ConfigError(
+            f"sample_steps={config.sample_steps}: must be <= n_boundaries - 1 = {config.n_boundaries - 1}"
+        )
     if not 0.0 < config.eps < config.T:
         raise ConfigError(f"eps={config.eps}, T={config.T}: need 0 < eps < T")
     for name in ("sigma_data", "rho", "grad_clip"):
@@ -246,7 +282,8 @@ def validate(config: Config) -> Config:
     per_env = config.buffer_size // config.n_envs
     if per_env < 2 * env.episode_length:
         raise ConfigError(
-            f"buffer_size={config.buffer_size}: must hold at least 2 episodes ({2 * env.episode_length} steps) "
+            f"buffer_size={config.buffer_size}: must hold at least 2 episodes "
+            f"({2 * env.episode_length} steps) "
             f"per env, i.e. >= {2 * env.episode_length * config.n_envs} with n_envs={config.n_envs}"
         )
     if config.warmup_steps < config.batch_size and config.warmup_steps < config.total_steps:
@@ -260,9 +297,14 @@ def validate(config: Config) -> Config:
 def _validate_variants(config: Config) -> None:
     """Fields of the policy variants and the baselines (hatd3, hasac, mappo)."""
     _positive_int(
-        config, "diffusion_steps", "dpm_steps", "hatd3_policy_delay", "mappo_rollout_length", "mappo_epochs",
+        config,
+        "diffusion_steps",
+        "dpm_steps",
+        "hatd3_policy_delay",
+        "mappo_rollout_length",
+        "mappo_epochs",
         "mappo_minibatches",
-    )  # fmt: skip
+    )
     if config.dpm_order not in (1, 2):
         raise ConfigError(f"dpm_order={config.dpm_order!r}: allowed: 1, 2")
     if not 0.0 < config.diffusion_beta_min < config.diffusion_beta_max:
@@ -312,13 +354,23 @@ ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
 # so that 20 envs x 250 divides the 10000-step evaluation period).
 MAPPO_DEFAULTS: dict[str, dict[str, Any]] = {
     "mpe": dict(
-        actor_lr=7e-4, critic_lr=7e-4, n_envs=40, mappo_rollout_length=25, mappo_epochs=10, mappo_clip=0.2,
+        actor_lr=7e-4,
+        critic_lr=7e-4,
+        n_envs=40,
+        mappo_rollout_length=25,
+        mappo_epochs=10,
+        mappo_clip=0.2,
     ),
     "mujoco": dict(
-        actor_lr=5e-4, critic_lr=5e-4, n_envs=20, mappo_rollout_length=250, mappo_epochs=15, mappo_clip=0.05,
+        actor_lr=5e-4,
+        critic_lr=5e-4,
+        n_envs=20,
+        mappo_rollout_length=250,
+        mappo_epochs=15,
+        mappo_clip=0.05,
         mappo_hidden=(128, 128, 128),
     ),
-}  # fmt: skip
+}
 
 
 def paper_config(env: str, reward: str = "dense", **changes: Any) -> Config:

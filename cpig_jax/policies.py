@@ -9,7 +9,8 @@ A `PolicyModel` is a bundle of pure functions for ONE agent (the learner vmaps o
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
@@ -29,9 +30,15 @@ class PolicyModel(NamedTuple):
 def consistency_policy(config: Config, act_dim: int) -> PolicyModel:
     """CPIG's consistency-model policy f_theta (eq. 4), one-step (or `sample_steps`) generation."""
     schedule = consistency.ConsistencySchedule(
-        sigma_data=config.sigma_data, eps=config.eps, T=config.T, rho=config.rho, n_boundaries=config.n_boundaries
+        sigma_data=config.sigma_data,
+        eps=config.eps,
+        T=config.T,
+        rho=config.rho,
+        n_boundaries=config.n_boundaries,
     )
-    net = consistency.ConsistencyNet(act_dim=act_dim, hidden=config.actor_hidden, n_layers=config.actor_layers)
+    net = consistency.ConsistencyNet(
+        act_dim=act_dim, hidden=config.actor_hidden, n_layers=config.actor_layers
+    )
 
     def init(key, obs, psi, mask):
         u = jnp.zeros(obs.shape[:-1] + (act_dim,))
@@ -39,7 +46,9 @@ def consistency_policy(config: Config, act_dim: int) -> PolicyModel:
         return net.init(key, obs, u, psi, mask, tau)["params"]
 
     def sample(params, obs, psi, mask, key):
-        return consistency.sample_actions(net, params, obs, psi, mask, key, schedule, n_steps=config.sample_steps)
+        return consistency.sample_actions(
+            net, params, obs, psi, mask, key, schedule, n_steps=config.sample_steps
+        )
 
     def reference_loss(params, ema_params, obs, actions, psi, mask, key):
         return consistency.reference_loss(

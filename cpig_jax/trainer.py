@@ -14,7 +14,8 @@ TrainState donated so the replay buffer is updated in place.
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -83,7 +84,9 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
     if not on_policy:
         buffer = make_replay_buffer(env, config.buffer_size, config.n_envs, config.history_len)
     n_envs, h = config.n_envs, config.history_len
-    scalar_info = sorted(k for k, v in jax.eval_shape(env.reset, jax.random.key(0))[1].info.items() if v.shape == ())
+    scalar_info = sorted(
+        k for k, v in jax.eval_shape(env.reset, jax.random.key(0))[1].info.items() if v.shape == ()
+    )
 
     def init(key: jax.Array, hparams: HParams) -> TrainState:
         learner_key, env_key, key = jax.random.split(key, 3)
@@ -130,7 +133,13 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         rollout, ts, stats = advance(ro, actions, step_key)
         t_in_episode = ro.env_state.step
         buf = buffer.add(
-            state.buffer, ro.global_state, ro.obs_history[:, :, -1], t_in_episode, actions, ts, state.hparams.gamma
+            state.buffer,
+            ro.global_state,
+            ro.obs_history[:, :, -1],
+            t_in_episode,
+            actions,
+            ts,
+            state.hparams.gamma,
         )
         return state.replace(buffer=buf, rollout=rollout, env_steps=state.env_steps + n_envs), stats
 
@@ -157,7 +166,9 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
             batch = buffer.sample(state.buffer, sample_key, config.batch_size)
             return algo.update(learner, batch, update_key, state.hparams)
 
-        learner, metrics = jax.lax.scan(one_update, state.learner, jax.random.split(key, config.updates_per_step))
+        learner, metrics = jax.lax.scan(
+            one_update, state.learner, jax.random.split(key, config.updates_per_step)
+        )
         return state.replace(learner=learner), jax.tree.map(jnp.mean, metrics)
 
     def off_policy_iteration(state: TrainState, learn: bool) -> tuple[TrainState, dict]:
@@ -222,7 +233,9 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
             "train_episodes": episodes,
         }
         for k in scalar_info:
-            metrics[f"train_{k}"] = jnp.where(episodes > 0, jnp.sum(per_iter.pop(f"info_{k}_sum")) / denom, jnp.nan)
+            metrics[f"train_{k}"] = jnp.where(
+                episodes > 0, jnp.sum(per_iter.pop(f"info_{k}_sum")) / denom, jnp.nan
+            )
         metrics.update({k: jnp.mean(v) for k, v in per_iter.items()})
         key, eval_key = jax.random.split(state.key)
         metrics.update(evaluate(state, eval_key))
@@ -232,9 +245,15 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
     init_batch = jax.jit(jax.vmap(init))
     train_chunk_batch = jax.jit(jax.vmap(train_chunk, in_axes=(0, None)), static_argnums=1, donate_argnums=0)
     return Trainer(
-        config, env, init, train_chunk, evaluate, init_batch, train_chunk_batch,
+        config,
+        env,
+        init,
+        train_chunk,
+        evaluate,
+        init_batch,
+        train_chunk_batch,
         0 if buffer is None else buffer.bytes_per_seed,
-    )  # fmt: skip
+    )
 
 
 def stack_hparams(hparams: list[HParams]) -> HParams:
@@ -247,4 +266,12 @@ def seed_keys(seeds: list[int]) -> jax.Array:
     return jnp.stack([jax.random.key(s) for s in seeds])
 
 
-__all__ = ["TrainState", "RolloutState", "Trainer", "make_trainer", "push_history", "stack_hparams", "seed_keys"]
+__all__ = [
+    "TrainState",
+    "RolloutState",
+    "Trainer",
+    "make_trainer",
+    "push_history",
+    "stack_hparams",
+    "seed_keys",
+]

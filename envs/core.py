@@ -113,14 +113,18 @@ class MultiAgentEnv:
         index = jnp.asarray(self.obs_index)
         gathered = jnp.take(global_state, jnp.maximum(index, 0), axis=-1)
         gathered = jnp.where(index >= 0, gathered, 0.0)
-        ids = jnp.broadcast_to(jnp.eye(self.n_agents, dtype=gathered.dtype), gathered.shape[:-1] + (self.n_agents,))
+        ids = jnp.broadcast_to(
+            jnp.eye(self.n_agents, dtype=gathered.dtype), gathered.shape[:-1] + (self.n_agents,)
+        )
         return jnp.concatenate([gathered, ids], axis=-1)
 
     def reset(self, key: jax.Array) -> tuple[Any, TimeStep]:
         state = self.reset_state(key)
         obs, gstate = self.observe(state), self.global_state(state).astype(jnp.float32)
         false = jnp.zeros((), bool)
-        timestep = TimeStep(obs, gstate, jnp.zeros((), jnp.float32), false, false, obs, gstate, self.info(state))
+        timestep = TimeStep(
+            obs, gstate, jnp.zeros((), jnp.float32), false, false, obs, gstate, self.info(state)
+        )
         return state, timestep
 
     def step(self, state: Any, actions: jax.Array, key: jax.Array) -> tuple[Any, TimeStep]:
@@ -153,7 +157,8 @@ class MultiAgentEnv:
 
     def __repr__(self) -> str:
         return (
-            f"{type(self).__name__}(name={self.name!r}, reward={self.reward_type!r}, n_agents={self.n_agents}, "
+            f"{type(self).__name__}(name={self.name!r}, reward={self.reward_type!r}, "
+            f"n_agents={self.n_agents}, "
             f"obs_sizes={self.obs_sizes}, act_sizes={self.act_sizes}, state_dim={self.state_dim}, "
             f"episode_length={self.episode_length})"
         )

@@ -33,9 +33,16 @@ from cpig_jax.config import ALGOS, Config, make_hparams, paper_config, validate
 from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
 
 SMOKE = dict(
-    actor_hidden=16, actor_layers=2, critic_hidden=(16, 16), code_dim=4, encoder_hidden=8, decoder_hidden=(8,),
-    batch_size=16, buffer_size=400, eval_episodes=2,
-)  # fmt: skip
+    actor_hidden=16,
+    actor_layers=2,
+    critic_hidden=(16, 16),
+    code_dim=4,
+    encoder_hidden=8,
+    decoder_hidden=(8,),
+    batch_size=16,
+    buffer_size=400,
+    eval_episodes=2,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +103,9 @@ def time_training(config: Config, n_seeds: int, repeats: int) -> Timing:
     eval_s = median_seconds(lambda: evaluate(holder["state"], eval_keys), repeats)
     iter_s = max(chunk_s - eval_s, 0.0) / config.iters_per_chunk
     steps = config.n_envs * n_seeds
-    return Timing(config.env, config.algo, n_seeds, 1e3 * iter_s, steps / iter_s if iter_s else float("inf"), compile_s)
+    return Timing(
+        config.env, config.algo, n_seeds, 1e3 * iter_s, steps / iter_s if iter_s else float("inf"), compile_s
+    )
 
 
 def parse_set(items: list[str]) -> dict:
@@ -128,13 +137,16 @@ def markdown(rows: list[Timing], command: str) -> str:
     ]
     for r in rows:
         lines.append(
-            f"| {r.env} | {r.algo} | {r.seeds} | {r.ms_per_iter:.2f} | {r.env_steps_per_s:,.0f} | {r.compile_s:.1f} |"
+            f"| {r.env} | {r.algo} | {r.seeds} | {r.ms_per_iter:.2f} | {r.env_steps_per_s:,.0f} "
+            f"| {r.compile_s:.1f} |"
         )
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> list[Timing]:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--env", default="navigation")
     parser.add_argument("--algos", default="cpig", help="comma list, or 'all' (every algorithm implemented)")
     parser.add_argument("--seeds", default="1,5")
@@ -156,17 +168,27 @@ def main(argv: list[str] | None = None) -> list[Timing]:
     for algo in algos:
         eval_every = args.iters * args.n_envs
         config = paper_config(
-            args.env, algo=algo, n_envs=args.n_envs, updates_per_step=args.updates_per_step,
-            eval_every=eval_every, warmup_steps=max(eval_every, overrides.get("batch_size", 256)),
-            total_steps=10 * eval_every, **overrides,
-        )  # fmt: skip
+            args.env,
+            algo=algo,
+            n_envs=args.n_envs,
+            updates_per_step=args.updates_per_step,
+            eval_every=eval_every,
+            warmup_steps=max(eval_every, overrides.get("batch_size", 256)),
+            total_steps=10 * eval_every,
+            **overrides,
+        )
         config = validate(config)
         for n in seeds:
             row = time_training(config, n, args.repeats)
             rows.append(row)
-            print(f"{row.env:>14} {row.algo:>10} seeds={row.seeds}: {row.ms_per_iter:8.2f} ms/iter "
-                  f"{row.env_steps_per_s:12,.0f} env steps/s (compile {row.compile_s:.1f}s)", flush=True)  # fmt: skip
-    table = markdown(rows, "python experiments/bench_train.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+            print(
+                f"{row.env:>14} {row.algo:>10} seeds={row.seeds}: {row.ms_per_iter:8.2f} ms/iter "
+                f"{row.env_steps_per_s:12,.0f} env steps/s (compile {row.compile_s:.1f}s)",
+                flush=True,
+            )
+    table = markdown(
+        rows, "python experiments/bench_train.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    )
     print(table)
     if args.out:
         with args.out.open("a") as f:

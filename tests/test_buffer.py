@@ -63,7 +63,9 @@ def test_sample_next_state_and_histories():
         # The next state is the reached (pre-reset) state: slot t+1 normally, the side table at truncation.
         # After a terminal step it is not needed (no bootstrap), so it is not checked there.
         if not bool(new_ts.terminal):
-            np.testing.assert_array_equal(next_states[rows], np.broadcast_to(new_ts.final_global_state, (rows.size, 3)))
+            np.testing.assert_array_equal(
+                next_states[rows], np.broadcast_to(new_ts.final_global_state, (rows.size, 3))
+            )
             next_obs = np.asarray(batch.next_obs)[rows]
             np.testing.assert_array_equal(next_obs, np.broadcast_to(new_ts.final_obs, (rows.size, 2, 4)))
         prev = np.asarray(batch.obs_history)[rows, :, 0]
@@ -71,16 +73,25 @@ def test_sample_next_state_and_histories():
             np.testing.assert_array_equal(prev, np.broadcast_to(history[t - 1][0].obs, prev.shape))
         else:  # first step of an episode: the history is zero before it
             assert np.all(prev == 0.0)
-        np.testing.assert_array_equal(np.asarray(batch.next_obs_history)[rows, :, 0], np.broadcast_to(ts.obs, prev.shape))
-        # The episode's end for the bootstrap of R: episode 1 was truncated after step 3, episode 2 terminated.
+        np.testing.assert_array_equal(
+            np.asarray(batch.next_obs_history)[rows, :, 0], np.broadcast_to(ts.obs, prev.shape)
+        )
+        # The episode's end, for the bootstrap of R: episode 1 was truncated after step 3, episode 2
+        # terminated.
         if t < 4:
             assert np.all(np.asarray(batch.tail_truncated)[rows])
             np.testing.assert_array_equal(np.asarray(batch.steps_to_tail)[rows], 4 - T_IN_EPISODE[t])
             tail = np.asarray(history[3][1].final_global_state)
-            np.testing.assert_array_equal(np.asarray(batch.tail_global_state)[rows], np.broadcast_to(tail, (rows.size, 3)))
+            np.testing.assert_array_equal(
+                np.asarray(batch.tail_global_state)[rows], np.broadcast_to(tail, (rows.size, 3))
+            )
             tail_obs = np.asarray(batch.tail_obs_history)[rows]
-            np.testing.assert_array_equal(tail_obs[:, :, -1], np.broadcast_to(history[3][1].final_obs, (rows.size, 2, 4)))
-            np.testing.assert_array_equal(tail_obs[:, :, 0], np.broadcast_to(history[3][0].obs, (rows.size, 2, 4)))
+            np.testing.assert_array_equal(
+                tail_obs[:, :, -1], np.broadcast_to(history[3][1].final_obs, (rows.size, 2, 4))
+            )
+            np.testing.assert_array_equal(
+                tail_obs[:, :, 0], np.broadcast_to(history[3][0].obs, (rows.size, 2, 4))
+            )
         elif t < 6:
             assert not np.any(np.asarray(batch.tail_truncated)[rows])
             np.testing.assert_array_equal(np.asarray(batch.steps_to_tail)[rows], 2 - T_IN_EPISODE[t])
@@ -93,7 +104,9 @@ def test_rtg_window_wraps_circular_buffer():
     buffer = make_replay_buffer(env, buffer_size=10, n_envs=1, history_len=1)
     buf, _ = run(env, buffer, steps=12)  # 3 truncated episodes; slots wrap after 10 writes
     # Slots hold steps 10, 11 (episode 3: t 2, 3) at 0, 1 and steps 2..9 at 2..9.
-    np.testing.assert_allclose(np.asarray(buf.returns_to_go[:, 0]), [5.0, 4.0, 5.0, 4.0, 3.25, 4.5, 5.0, 4.0, 3.25, 4.5])
+    np.testing.assert_allclose(
+        np.asarray(buf.returns_to_go[:, 0]), [5.0, 4.0, 5.0, 4.0, 3.25, 4.5, 5.0, 4.0, 3.25, 4.5]
+    )
 
 
 def test_buffer_rejects_too_small_capacity():

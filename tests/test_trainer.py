@@ -10,10 +10,22 @@ from cpig_jax.trainer import make_trainer, push_history, seed_keys, stack_hparam
 from tests.toy_env import ToyEnv
 
 TINY = dict(
-    n_envs=2, updates_per_step=2, eval_every=20, eval_episodes=3, buffer_size=200, batch_size=16,
-    warmup_steps=20, total_steps=60, actor_hidden=16, actor_layers=2, critic_hidden=(16, 16), code_dim=4,
-    encoder_hidden=8, decoder_hidden=(8,), history_len=2,
-)  # fmt: skip
+    n_envs=2,
+    updates_per_step=2,
+    eval_every=20,
+    eval_episodes=3,
+    buffer_size=200,
+    batch_size=16,
+    warmup_steps=20,
+    total_steps=60,
+    actor_hidden=16,
+    actor_layers=2,
+    critic_hidden=(16, 16),
+    code_dim=4,
+    encoder_hidden=8,
+    decoder_hidden=(8,),
+    history_len=2,
+)
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +85,10 @@ def test_warmup_chunk_does_not_update_and_learning_chunk_does(trainer):
     assert_trees_close(state1.learner.critic, before, rtol=0, atol=0)
     assert int(state1.env_steps[0]) == 20 and int(state1.buffer.size[0]) == 10
     state2, m2 = trainer.train_chunk_batch(state1, True)
-    changed = [not np.allclose(a, b) for a, b in zip(jax.tree.leaves(state2.learner.critic), jax.tree.leaves(before))]
+    changed = [
+        not np.allclose(a, b)
+        for a, b in zip(jax.tree.leaves(state2.learner.critic), jax.tree.leaves(before), strict=True)
+    ]
     assert all(changed)
     for key in ("critic_loss", "actor_loss", "reference_fraction", "q_mean", "recon_loss", "perplexity"):
         assert np.isfinite(m2[key]).all(), key

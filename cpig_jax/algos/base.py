@@ -11,7 +11,8 @@ trainer has just collected from every env with `act(..., explore=True)`; they ha
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import optax
@@ -50,7 +51,8 @@ class Algorithm(NamedTuple):
 def adam(learning_rate: jax.Array, grad_clip: float) -> optax.GradientTransformation:
     """Adam behind a global-norm clip; the learning rate sits in the optimiser state, so it can be traced."""
     return optax.chain(
-        optax.clip_by_global_norm(grad_clip), optax.inject_hyperparams(optax.adam)(learning_rate=learning_rate)
+        optax.clip_by_global_norm(grad_clip),
+        optax.inject_hyperparams(optax.adam)(learning_rate=learning_rate),
     )
 
 

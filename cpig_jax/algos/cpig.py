@@ -21,9 +21,17 @@ from cpig_jax.policies import PolicyModel, make_policy, tree_ema
 from envs.core import MultiAgentEnv
 
 METRICS = (
-    "critic_loss", "actor_loss", "policy_loss", "reference_loss", "reference_fraction", "q_mean",
-    "vq_loss", "recon_loss", "perplexity", "code_usage",
-)  # fmt: skip
+    "critic_loss",
+    "actor_loss",
+    "policy_loss",
+    "reference_loss",
+    "reference_fraction",
+    "q_mean",
+    "vq_loss",
+    "recon_loss",
+    "perplexity",
+    "code_usage",
+)
 
 
 @struct.dataclass
@@ -62,7 +70,9 @@ def make_cpig(
         actor_key, critic_key, enc_key, dec_key, code_key = jax.random.split(key, 5)
         obs, psi, mask = jnp.zeros((1, obs_dim)), jnp.zeros((1, psi_dim)), jnp.ones((1,))
         actor = jax.vmap(lambda k: policy.init(k, obs, psi, mask))(jax.random.split(actor_key, n_agents))
-        critic_params = critic.init(critic_key, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n_agents, act_dim)))
+        critic_params = critic.init(
+            critic_key, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n_agents, act_dim))
+        )
         if use_intention:
             hist = jnp.zeros((1, h, obs_dim))
             enc = jax.vmap(lambda k: encoder.init(k, hist))(jax.random.split(enc_key, n_agents))
@@ -83,13 +93,18 @@ def make_cpig(
         )
 
     def infer_psi(learner: CPIGLearner, obs_history: jax.Array) -> jax.Array:
-        """Execution mode: each agent's code from its own history. [n_agents, ..., h, obs_dim] -> [n_agents, ..., m]."""
+        """Execution mode: each agent's code from its own history.
+
+        [n_agents, ..., h, obs_dim] -> [n_agents, ..., m].
+        """
         if not use_intention:
             return jnp.zeros(obs_history.shape[:-2] + (0,))
         z_e = over_agents(encoder.apply)(learner.encoder, obs_history)
         return intention.nearest_code(z_e, learner.codebook)[1]
 
-    def act(learner: CPIGLearner, obs_history: jax.Array, key: jax.Array, hp: HParams, explore: bool) -> jax.Array:
+    def act(
+        learner: CPIGLearner, obs_history: jax.Array, key: jax.Array, hp: HParams, explore: bool
+    ) -> jax.Array:
         mask_key, sample_key, noise_key = jax.random.split(key, 3)
         psi = infer_psi(learner, obs_history)
         obs = obs_history[:, -1]
@@ -116,7 +131,9 @@ def make_cpig(
             commit = intention.commitment_loss(z_e, quantized, hp.beta)
             return recon + commit, (recon, commit, z_e, indices)
 
-        grads, (recon, commit, z_e, indices) = jax.grad(loss_fn, has_aux=True)((learner.encoder, learner.decoder))
+        grads, (recon, commit, z_e, indices) = jax.grad(loss_fn, has_aux=True)(
+            (learner.encoder, learner.decoder)
+        )
         updates, opt = adam(hp.intention_lr, config.grad_clip).update(
             grads, learner.intention_opt, (learner.encoder, learner.decoder)
         )
@@ -126,11 +143,18 @@ def make_cpig(
             codebook = intention.restart_dead_codes(codebook, z_e, key, config.dead_code_threshold)
         stats = intention.codebook_stats(indices, config.n_codes)
         learner = learner.replace(encoder=enc, decoder=dec, codebook=codebook, intention_opt=opt)
-        return learner, {"vq_loss": commit, "recon_loss": recon, "perplexity": stats["perplexity"],
-                         "code_usage": stats["usage"]}  # fmt: skip
+        return learner, {
+            "vq_loss": commit,
+            "recon_loss": recon,
+            "perplexity": stats["perplexity"],
+            "code_usage": stats["usage"],
+        }
 
     def joint_with(batch_actions: jax.Array, new_actions: jax.Array) -> jax.Array:
-        """For each agent a: the buffer's joint action with agent a's entry replaced. -> [n_agents, B, n_agents, A]."""
+        """For each agent a: the buffer's joint action with agent a's entry replaced.
+
+        -> [n_agents, B, n_agents, A].
+        """
         own = jnp.eye(n_agents, dtype=bool)[:, None, :, None]
         return jnp.where(own, jnp.swapaxes(new_actions, 0, 1)[None], batch_actions[None])
 
@@ -163,8 +187,13 @@ def make_cpig(
         learner = learner.replace(
             actor=actor, actor_opt=opt, actor_ema=tree_ema(learner.actor_ema, actor, hp.policy_ema_decay)
         )
-        metrics = {"actor_loss": hp.eta * pi_loss + hp.alpha * ref_loss, "policy_loss": pi_loss,
-                   "reference_loss": ref_loss, "reference_fraction": ref_frac, "q_mean": q_mean}  # fmt: skip
+        metrics = {
+            "actor_loss": hp.eta * pi_loss + hp.alpha * ref_loss,
+            "policy_loss": pi_loss,
+            "reference_loss": ref_loss,
+            "reference_fraction": ref_frac,
+            "q_mean": q_mean,
+        }
         return learner, metrics
 
     def update_critics(learner: CPIGLearner, batch: Batch, psi_next, masks, key: jax.Array, hp: HParams):
@@ -183,9 +212,13 @@ def make_cpig(
         updates, opt = adam(hp.critic_lr, config.grad_clip).update(grads, learner.critic_opt, learner.critic)
         params = jax.tree.map(jnp.add, learner.critic, updates)
         target_params = tree_ema(learner.critic_target, params, 1.0 - hp.tau)
-        return learner.replace(critic=params, critic_opt=opt, critic_target=target_params), {"critic_loss": loss}
+        return learner.replace(critic=params, critic_opt=opt, critic_target=target_params), {
+            "critic_loss": loss
+        }
 
-    def bootstrapped_returns(learner: CPIGLearner, batch: Batch, psi_tail, masks, key: jax.Array, hp: HParams):
+    def bootstrapped_returns(
+        learner: CPIGLearner, batch: Batch, psi_tail, masks, key: jax.Array, hp: HParams
+    ):
         """R + gamma^k min_i Q_target_i(s_T, u_T) where the episode hit its time limit at T = t + k.
 
         The stored return-to-go stops at the time limit while Q bootstraps through it, so without this tail
@@ -194,7 +227,9 @@ def make_cpig(
         if not config.reference_bootstrap:
             return batch.returns_to_go
         tail_obs = jnp.swapaxes(batch.tail_obs_history[..., -1, :], 0, 1)
-        tail_actions = over_agents(policy.sample)(learner.actor_ema, tail_obs, psi_tail, masks, jax.random.split(key, n_agents))
+        tail_actions = over_agents(policy.sample)(
+            learner.actor_ema, tail_obs, psi_tail, masks, jax.random.split(key, n_agents)
+        )
         tail_actions = jnp.swapaxes(tail_actions * action_mask[:, None], 0, 1)
         tail_q = jnp.min(critic.apply(learner.critic_target, batch.tail_global_state, tail_actions), axis=0)
         tail = jnp.where(batch.tail_truncated, hp.gamma**batch.steps_to_tail * tail_q, 0.0)
@@ -210,9 +245,13 @@ def make_cpig(
         histories = jnp.stack([batch.obs_history, batch.next_obs_history, batch.tail_obs_history])
         psi, psi_next, psi_tail = infer_psi(learner, jnp.moveaxis(histories, 2, 0)).swapaxes(0, 1)
         batch_size = batch.reward.shape[0]
-        masks = jax.random.bernoulli(mask_key, hp.mask_keep_prob, (3, n_agents, batch_size)).astype(jnp.float32)
+        masks = jax.random.bernoulli(mask_key, hp.mask_keep_prob, (3, n_agents, batch_size)).astype(
+            jnp.float32
+        )
         if use_reference:
-            batch = batch.replace(returns_to_go=bootstrapped_returns(learner, batch, psi_tail, masks[2], tail_key, hp))
+            batch = batch.replace(
+                returns_to_go=bootstrapped_returns(learner, batch, psi_tail, masks[2], tail_key, hp)
+            )
         learner, actor_metrics = update_actors(learner, batch, psi, masks[0], actor_key, hp)
         learner, critic_metrics = update_critics(learner, batch, psi_next, masks[1], critic_key, hp)
         return learner, {**metrics, **actor_metrics, **critic_metrics}
