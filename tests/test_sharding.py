@@ -2,9 +2,10 @@
 
 The device count of the CPU backend is fixed when JAX starts (XLA_FLAGS), so the 4-device checks run in a
 child process: `python -m tests.test_sharding` runs `child_main` and exits non-zero on a failed check.
-The host-side checks that need no second device run here directly. The child uses HATD3 rather than CPIG:
-the sharding wraps any algorithm's `init` / `train_chunk` the same way, and HATD3 compiles in about half
-the time (CPIG's 1- and 4-device programs took over 2 minutes to compile on 2 shared cores).
+The host-side checks that need no second device run here directly. The child trains CPIG, not the
+faster-compiling HATD3: HATD3's ReLU units flip on float rounding (a per-device batch of 1 run vs 4), and
+after a few Adam steps whole columns of its parameters differ by ~2%, which no tight tolerance survives;
+CPIG's Mish networks stay within float32 rounding.
 """
 
 import os
@@ -85,21 +86,25 @@ def child_main() -> None:
     from tests.toy_env import ToyEnv
 
     assert jax.local_device_count() == N_DEVICES, jax.devices()
-    trainer = make_trainer(Config(**TINY, algo="hatd3"), ToyEnv(episode_length=5))
+    trainer = make_trainer(Config(**TINY), ToyEnv(episode_length=5))
     seeds = list(range(N_DEVICES))
     hparams = stack_hparams([make_hparams(trainer.config)] * len(seeds))
 
-    def run(tr):
-        state = tr.init_batch(seed_keys(seeds), hparams)
+    def run(tr, state):
         metrics = []
         for learn in (False, True):  # a warm-up chunk, then a learning chunk
             state, m = tr.train_chunk_batch(state, learn)
             metrics.append(m)
         return state, metrics
 
-    single_state, single_metrics = run(trainer)  # make_trainer's own program, on the default device
     mesh = run_mesh(N_DEVICES)
-    sharded_state, sharded_metrics = run(sharded_trainer(trainer, mesh))
+    sharded = sharded_trainer(trainer, mesh)
+    # One init, the sharded one, copied whole onto device 0 for the 1-device run: compiling make_trainer's
+    # init_batch as well would add ~20 s, and init is per-run code with nothing batch-dependent in it.
+    start = sharded.init_batch(seed_keys(seeds), hparams)
+    single_start = jax.device_put(start, jax.devices()[0])  # a new buffer: the sharded one is donated below
+    single_state, single_metrics = run(trainer, single_start)  # make_trainer's own chunk program
+    sharded_state, sharded_metrics = run(sharded, start)
 
     # Every leaf, keys and replay buffer included, lives on all 4 devices with one run per device.
     for leaf in jax.tree.leaves(sharded_state) + jax.tree.leaves(sharded_metrics):
