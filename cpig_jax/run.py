@@ -33,10 +33,11 @@ from cpig_jax.checkpoint import CheckpointError
 from cpig_jax.cli_config import RunSpec
 from cpig_jax.config import ALGOS, SWEEPABLE, ConfigError, make_hparams
 from cpig_jax.progress import Progress
+from cpig_jax.sharding import check_runs_divisible, run_mesh, shard_runs, sharded_trainer
 from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
 
 DEFAULT_CHECKPOINT_EVERY = 100_000  # env steps per seed
-RESUME_FLAGS = ("steps", "checkpoint_every")  # the only flags a resumed run may change
+RESUME_FLAGS = ("steps", "checkpoint_every", "devices")  # the only flags a resumed run may change
 CPU_MEMORY_FRACTION = 0.5  # the state plus its host copy while checkpointing must fit the free RAM
 DEVICE_MEMORY_FRACTION = 0.9  # leave room on an accelerator for parameters, activations and XLA
 
@@ -120,6 +121,13 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"env steps between checkpoints, rounded up to whole "
         f"chunks (default {DEFAULT_CHECKPOINT_EVERY}); one is always saved at the end and on SIGINT/SIGTERM",
     )
+    a(
+        "--devices",
+        type=int,
+        metavar="N",
+        help="split the (sweep point, seed) runs evenly over N local devices (default 1; N must divide the "
+        "number of runs); results match a 1-device run to float rounding. May be changed on --resume",
+    )
     return p
 
 
@@ -129,6 +137,7 @@ class Plan:
     out: Path
     resume: bool
     checkpoint_every: int  # env steps per seed
+    devices: int = 1  # local devices the runs are split over: placement only, not part of the run identity
 
 
 def given(args: argparse.Namespace) -> dict[str, Any]:
@@ -144,7 +153,7 @@ def plan_fresh(args: argparse.Namespace, now: datetime.datetime) -> Plan:
         raise UsageError(
             f"--out {out}: exists and is not empty; continue it with --resume {out} or pick another --out"
         )
-    return Plan(spec, out, resume=False, checkpoint_every=_checkpoint_every(args))
+    return Plan(spec, out, resume=False, checkpoint_every=_checkpoint_every(args), devices=_devices(args))
 
 
 def plan_resume(args: argparse.Namespace) -> Plan:
@@ -153,7 +162,7 @@ def plan_resume(args: argparse.Namespace) -> Plan:
         flags = ", ".join("--" + k.replace("_", "-") for k in extra)
         raise UsageError(
             f"--resume: {flags} cannot be changed on resume (settings come from the run's config.json); "
-            "only --steps and --checkpoint-every may be given"
+            "only --steps, --checkpoint-every and --devices may be given"
         )
     out = Path(args.resume)
     saved = _read_json(out / "config.json", "--resume")
@@ -167,7 +176,9 @@ def plan_resume(args: argparse.Namespace) -> Plan:
             spec, config=cli_config.round_total_steps(spec.config.replace(total_steps=args.steps))
         )
     every = args.checkpoint_every if args.checkpoint_every is not None else saved.get("checkpoint_every")
-    return Plan(spec, out, resume=True, checkpoint_every=_checkpoint_every(args, every))
+    return Plan(
+        spec, out, resume=True, checkpoint_every=_checkpoint_every(args, every), devices=_devices(args)
+    )
 
 
 def _checkpoint_every(args: argparse.Namespace, fallback: int | None = None) -> int:
@@ -177,6 +188,12 @@ def _checkpoint_every(args: argparse.Namespace, fallback: int | None = None) -> 
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
         raise UsageError(f"--checkpoint-every={every!r}: must be an integer >= 1 (env steps)")
     return every
+
+
+def _devices(args: argparse.Namespace) -> int:
+    if args.devices is not None and args.devices < 1:
+        raise UsageError(f"--devices={args.devices}: must be an integer >= 1 (local devices)")
+    return 1 if args.devices is None else args.devices
 
 
 def _read_json(path: Path, flag: str) -> dict[str, Any]:
@@ -304,21 +321,40 @@ def prepare(plan: Plan) -> tuple[Any, Any, Any, dict]:
         trainer = make_trainer(cfg, envs.make(cfg.env, cfg.reward, **cfg.env_kwargs))
     except ValueError as err:  # e.g. an algorithm not implemented yet
         raise UsageError(f"algo={cfg.algo!r}: {err}") from None
+    mesh = device_mesh(plan, len(runs))
+    if mesh is not None:
+        trainer = sharded_trainer(trainer, mesh)
     device = jax.devices()[0]
     per_run, (budget, how) = trainer.buffer_bytes_per_seed, memory_budget(device)
-    need = per_run * len(runs)
-    sizes = f"{len(runs)} runs x {outputs.human_bytes(per_run)} = {outputs.human_bytes(need)}"
+    runs_here = len(runs) // plan.devices  # each device holds an equal share of the runs
+    need = per_run * runs_here
+    sizes = f"{runs_here} runs x {outputs.human_bytes(per_run)} = {outputs.human_bytes(need)}"
     buffers = f"replay buffers: {sizes}" if per_run else "no replay buffer (on-policy)"
-    print(f"{buffers} on {describe_device(device)}", flush=True)
+    where = describe_device(device) if mesh is None else f"each of {plan.devices} {device.platform} devices"
+    print(f"{buffers} on {where}", flush=True)
     if budget is not None and need > budget:
         raise UsageError(
             f"buffer_size={cfg.buffer_size}: the replay buffers need {outputs.human_bytes(need)} for "
-            f"{len(runs)} runs, more than {how}; lower buffer_size, --seeds or the sweep"
+            f"{runs_here} runs per device, more than {how}; lower buffer_size, --seeds or the sweep"
+            + ("" if mesh is None else f", or split them over more than {plan.devices} --devices")
         )
     keys = seed_keys([seed for _, seed in runs])
     hparams = stack_hparams([make_hparams(cfg, **point) for point, _ in runs])
     template = jax.eval_shape(trainer.init_batch, keys, hparams)
-    return trainer, keys, hparams, {"template": template, "device": describe_device(device)}
+    described = ", ".join(map(describe_device, [device] if mesh is None else mesh.devices.flat))
+    return trainer, keys, hparams, {"template": template, "device": described}
+
+
+def device_mesh(plan: Plan, n_runs: int) -> Any:
+    """The mesh the runs are split over, or None for one device (make_trainer's own program, unchanged)."""
+    if plan.devices == 1:
+        return None
+    try:
+        mesh = run_mesh(plan.devices)
+        check_runs_divisible(n_runs, plan.devices)  # here, before anything is compiled or written
+    except ValueError as err:
+        raise UsageError(f"--devices {plan.devices}: {err}") from None
+    return mesh
 
 
 def start_fresh(plan: Plan, trainer: Any, keys: Any, hparams: Any, device: str, argv: list[str]) -> dict:
@@ -429,7 +465,10 @@ def train(plan: Plan, trainer: Any, start: dict, stop: StopSignals) -> int:
     every_chunks = max(1, math.ceil(plan.checkpoint_every / cfg.eval_every))
     # Restored arrays are committed to a device and a fresh state is not; committing both the same way
     # gives a resumed run the very program (and persistent-cache entry) that the uninterrupted one ran.
-    state = jax.device_put(start["state"], jax.devices()[0])
+    if plan.devices == 1:
+        state = jax.device_put(start["state"], jax.devices()[0])
+    else:
+        state = shard_runs(start["state"], run_mesh(plan.devices))
     log, identity, last_ckpt = ChunkLog(plan, start), identity_of(spec), checkpoint.latest(ckpt_dir)
     for chunk in range(start["chunk"], cfg.n_chunks):
         state, metrics = trainer.train_chunk_batch(state, chunk >= cfg.warmup_chunks)
