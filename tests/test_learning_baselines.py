@@ -1,0 +1,128 @@
+"""Every variant and baseline learns on dense Navigation on CPU: its evaluation return clearly beats a
+uniform random policy under the same protocol (the trainer's `evaluate`: 64 parallel episodes of 25 steps,
+deterministic actions, mean team return), with small networks and a few thousand gradient updates.
+
+Measured on this project's 2-core machine (2026-12-13, jax 0.10.2), "final" = mean of the last four
+evaluations; random = -24.41 (256 episodes). Wall times: the first with 1-2 other jobs on the 2 cores
+(earlier settings, 32 evaluation episodes), the second with 3-4 other jobs.
+
+| algo       | env steps | gradient updates         | final seed 0 | final seed 1 | wall (s) |
+|------------|----------:|--------------------------|-------------:|-------------:|---------:|
+| hatd3      |    17,600 | 8,000 critic / 4,000 actor |       -20.11 |       -21.04 |  33 / 80 |
+| hasac      |    17,600 | 4,000                    |       -19.17 |       -19.52 |  29 / 57 |
+| mappo      |   400,000 | 5,000 (500 rollouts x 10 epochs) | -18.54 |       -18.06 |  26 / 47 |
+| cpig_wo_cp |    17,600 | 3,000                    |       -20.37 |       -21.00 |  33 / 76 |
+| cpig_dm    |    17,600 | 3,000                    |       -20.04 |       -20.48 |  45 / 103 |
+| cpig_dpm   |    17,600 | 3,000                    |       -19.78 |       -20.91 |  46 / 71 |
+
+Each test (seed 0) asserts final > random + 2.5; the smallest margin seen over both seeds is 3.4.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from cpig_jax.config import Config, make_hparams, validate
+from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+
+MARGIN = 2.5
+LAST = 4  # final = mean of the last LAST evaluations
+OFF_POLICY = dict(
+    env="navigation", n_envs=16, eval_every=1600, eval_episodes=64, buffer_size=100_000, warmup_steps=1600,
+    total_steps=17_600, gamma=0.95, actor_lr=1e-3, critic_lr=1e-3,
+)  # fmt: skip
+CPIG_NETS = dict(
+    actor_hidden=64, actor_layers=2, critic_hidden=(64, 64), code_dim=16, encoder_hidden=32,
+    decoder_hidden=(64,),
+)  # fmt: skip
+SETTINGS = {
+    "hatd3": dict(OFF_POLICY, harl_hidden=(64, 64), batch_size=128, updates_per_step=8),
+    # Temperature lr 10x HARL's so that exploration anneals within the short run.
+    "hasac": dict(OFF_POLICY, harl_hidden=(64, 64), batch_size=128, updates_per_step=4, hasac_alpha_lr=3e-3),
+    "cpig_wo_cp": dict(OFF_POLICY, **CPIG_NETS, batch_size=128, updates_per_step=3),
+    # Diffusion-QL's N = 5 denoising steps (the default 10 is twice as slow on CPU), batch 64.
+    "cpig_dm": dict(OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5),
+    "cpig_dpm": dict(OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5),
+    "mappo": dict(
+        env="navigation", n_envs=32, mappo_rollout_length=25, eval_every=20_000, eval_episodes=64,
+        total_steps=400_000, mappo_hidden=(64, 64), actor_lr=7e-4, critic_lr=7e-4,
+    ),
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def random_return() -> float:
+    """Mean team return of uniform random actions over 256 full episodes (the same episodes as evaluation:
+    reset, 25 steps, sum of the team reward)."""
+    env = envs.make("navigation")
+
+    def episode(key):
+        reset_key, key = jax.random.split(key)
+        state, _ = env.reset(reset_key)
+
+        def step(carry, k):
+            state, ret = carry
+            act_key, step_key = jax.random.split(k)
+            state, ts = env.step(state, env.random_actions(act_key), step_key)
+            return (state, ret + ts.reward), None
+
+        (_, ret), _ = jax.lax.scan(step, (state, 0.0), jax.random.split(key, env.episode_length))
+        return ret
+
+    return float(jnp.mean(jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(123), 256))))
+
+
+def train(algo: str, seed: int = 0) -> list[float]:
+    """Evaluation returns after every chunk (warm-up chunks included) of one seed."""
+    settings = dict(SETTINGS[algo])
+    hparams = {k: settings.pop(k) for k in ("gamma", "actor_lr", "critic_lr") if k in settings}
+    config = validate(Config(algo=algo, **settings, **hparams))
+    trainer = make_trainer(config, envs.make(config.env, config.reward))
+    state = trainer.init_batch(seed_keys([seed]), stack_hparams([make_hparams(config, **hparams)]))
+    evals = []
+    for chunk in range(config.n_chunks):
+        state, metrics = trainer.train_chunk_batch(state, chunk >= config.warmup_chunks)
+        evals.append(float(metrics["eval_return"][0]))
+    return evals
+
+
+def check_learns(algo: str, random_return: float) -> None:
+    evals = train(algo)
+    final = float(np.mean(evals[-LAST:]))
+    print(f"{algo}: final {final:.2f} vs random {random_return:.2f}; curve {np.round(evals, 2).tolist()}")
+    assert np.all(np.isfinite(evals))
+    assert final > random_return + MARGIN, f"{algo} {final:.2f} vs random {random_return:.2f}; curve {evals}"
+
+
+@pytest.mark.slow
+def test_hatd3_learns(random_return):
+    check_learns("hatd3", random_return)
+
+
+@pytest.mark.slow
+def test_hasac_learns(random_return):
+    check_learns("hasac", random_return)
+
+
+@pytest.mark.slow
+def test_mappo_learns(random_return):
+    check_learns("mappo", random_return)
+
+
+@pytest.mark.slow
+def test_cpig_wo_cp_learns(random_return):
+    check_learns("cpig_wo_cp", random_return)
+
+
+@pytest.mark.slow
+def test_cpig_dm_learns(random_return):
+    check_learns("cpig_dm", random_return)
+
+
+@pytest.mark.slow
+def test_cpig_dpm_learns(random_return):
+    check_learns("cpig_dpm", random_return)
