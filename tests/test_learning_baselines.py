@@ -20,14 +20,12 @@ Each test (seed 0) asserts final > random + 2.5; the smallest margin seen over b
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import envs
-from cpig_jax.config import Config, make_hparams, validate
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.config import Config, validate
+from tests.learning_utils import random_policy_return, train_evals
 
 MARGIN = 2.5
 LAST = 4  # final = mean of the last LAST evaluations
@@ -58,36 +56,14 @@ SETTINGS = {
 def random_return() -> float:
     """Mean team return of uniform random actions over 256 full episodes (the same episodes as evaluation:
     reset, 25 steps, sum of the team reward)."""
-    env = envs.make("navigation")
-
-    def episode(key):
-        reset_key, key = jax.random.split(key)
-        state, _ = env.reset(reset_key)
-
-        def step(carry, k):
-            state, ret = carry
-            act_key, step_key = jax.random.split(k)
-            state, ts = env.step(state, env.random_actions(act_key), step_key)
-            return (state, ret + ts.reward), None
-
-        (_, ret), _ = jax.lax.scan(step, (state, 0.0), jax.random.split(key, env.episode_length))
-        return ret
-
-    return float(jnp.mean(jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(123), 256))))
+    return random_policy_return(envs.make("navigation"), episodes=256)
 
 
 def train(algo: str, seed: int = 0) -> list[float]:
     """Evaluation returns after every chunk (warm-up chunks included) of one seed."""
     settings = dict(SETTINGS[algo])
     hparams = {k: settings.pop(k) for k in ("gamma", "actor_lr", "critic_lr") if k in settings}
-    config = validate(Config(algo=algo, **settings, **hparams))
-    trainer = make_trainer(config, envs.make(config.env, config.reward))
-    state = trainer.init_batch(seed_keys([seed]), stack_hparams([make_hparams(config, **hparams)]))
-    evals = []
-    for chunk in range(config.n_chunks):
-        state, metrics = trainer.train_chunk_batch(state, chunk >= config.warmup_chunks)
-        evals.append(float(metrics["eval_return"][0]))
-    return evals
+    return train_evals(validate(Config(algo=algo, **settings, **hparams)), seed, **hparams)
 
 
 def check_learns(algo: str, random_return: float) -> None:

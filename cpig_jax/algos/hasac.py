@@ -7,7 +7,7 @@ min_j Q_j(s, a) - alpha_i log pi_i at the joint action where the agents updated 
 their new policies; each agent's temperature alpha_i is tuned towards the target entropy -|A_i| right after
 its policy step, and the critic's joint temperature alpha_c towards -sum_i |A_i| (HARL's two kinds of
 alpha); then the target critics move by polyak averaging.
-Choices (README_ALGOS.md): 1-step TD targets (HARL: n-step 10), alpha initialised to `hasac_alpha_init`
+Choices (README.md, Algorithms): 1-step TD targets (HARL: n-step 10), alpha initialised to `hasac_alpha_init`
 (SPEC: 0.2; HARL's code starts log alpha at 0 when auto-tuning), no feature normalisation, no gradient
 clipping, the last observation of the history as input.
 """

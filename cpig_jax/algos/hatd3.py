@@ -5,7 +5,7 @@ One `update`: the twin critics regress onto the clipped double-Q target with tar
 updated one after another in a fresh random order (`sequential.py`), each maximising Q1 at the joint
 action where the agents updated before it already use their new policies; then the target actors and
 critics move by polyak averaging (HARL updates the targets only on actor steps, as TD3 does).
-Choices (documented in README_ALGOS.md): 1-step TD targets (HARL uses n-step 5-10 on MAMuJoCo), no input
+Choices (documented in README.md, Algorithms): 1-step TD targets (HARL uses n-step 5-10 on MAMuJoCo), no input
 feature normalisation, no gradient clipping (HARL clips none off-policy), the last observation of the
 history as input.
 """
