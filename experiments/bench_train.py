@@ -1,7 +1,9 @@
 """Training speed: milliseconds per training iteration and env steps per second, per algorithm and seed count.
 
 An iteration is the paper's Table II unit by default: one env step of each of `--n-envs` envs plus
-`--updates-per-step` gradient updates of all agents (defaults 1 and 1), batch 256, the paper's network sizes.
+`--updates-per-step` gradient updates of all agents (defaults 1 and 1), the paper's network sizes, each
+algorithm's batch size (pass `--set batch_size=256` for Table II's). For an on-policy algorithm (MAPPO) an
+iteration is a whole rollout; its time is reported per env step of the rollout (update included).
 Timing: the jitted, seed-vmapped chunk (`Trainer.train_chunk_batch`, learning on, after a warm-up chunk that
 fills the buffer), compiled and run once before timing, `block_until_ready`, median of `--repeats` calls;
 the chunk's evaluation is timed on its own (jit(vmap(evaluate))) and subtracted, so the number is the
@@ -101,7 +103,9 @@ def time_training(config: Config, n_seeds: int, repeats: int) -> Timing:
     jax.block_until_ready(evaluate(holder["state"], eval_keys))
     chunk_s = median_seconds(chunk, repeats)
     eval_s = median_seconds(lambda: evaluate(holder["state"], eval_keys), repeats)
-    iter_s = max(chunk_s - eval_s, 0.0) / config.iters_per_chunk
+    # On-policy iterations hold a whole rollout: report per vector env step, as for off-policy ones.
+    vector_steps = config.iters_per_chunk * config.steps_per_iteration // config.n_envs
+    iter_s = max(chunk_s - eval_s, 0.0) / vector_steps
     steps = config.n_envs * n_seeds
     return Timing(
         config.env, config.algo, n_seeds, 1e3 * iter_s, steps / iter_s if iter_s else float("inf"), compile_s
@@ -173,10 +177,11 @@ def main(argv: list[str] | None = None) -> list[Timing]:
             n_envs=args.n_envs,
             updates_per_step=args.updates_per_step,
             eval_every=eval_every,
-            warmup_steps=max(eval_every, overrides.get("batch_size", 256)),
             total_steps=10 * eval_every,
             **overrides,
         )
+        if "warmup_steps" not in overrides:  # fill the buffer past one batch of this algorithm's size
+            config = config.replace(warmup_steps=max(eval_every, config.batch_size))
         config = validate(config)
         for n in seeds:
             row = time_training(config, n, args.repeats)
