@@ -3,8 +3,9 @@
 For each env and batch size: `jit(lax.scan(vmap(env.step)))` with random actions drawn inside the scan
 (auto-reset, observations, rewards included), against the same scan over `vmap` of the bare physics, i.e.
 `frame_skip` `mjx.step` calls on the same mjx.Model under a random ctrl. Compilation and one warm-up call are
-excluded; each timed call ends with `block_until_ready`; env and bare calls alternate (so that load from
-other processes hits both alike) and the median of `repeats` calls of each is reported.
+excluded; each timed call starts from the same reset states and ends with `block_until_ready`; env and bare
+calls alternate (so that load from other processes hits both alike); the median of `repeats` calls of each
+is reported.
 overhead_pct = (bare steps/s / env steps/s - 1) * 100: the extra time per env step the wrapper costs
 (observations, rewards, the per-step reset candidate and the auto-reset select; Reacher4 adds one
 `mjx.kinematics` per step for the reached tip, Humanoid one `mjx.rne_postconstraint` for cfrc_ext).
@@ -19,8 +20,10 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import faulthandler
 import os
 import platform
+import signal
 import statistics
 import sys
 import time
@@ -38,9 +41,8 @@ import envs as registry  # noqa: E402
 MJX_ENVS = ("halfcheetah_2x3", "halfcheetah_6x1", "hopper_3x1", "humanoid_17x1", "reacher4_2x1")
 
 
-def default_steps(batch: int) -> int:
-    """Scan length per timed call: about 4k env steps per call, at least 8 and at most 200 scan steps."""
-    return max(8, min(200, 4096 // batch))
+# Scan length per timed call: short of most episode ends from a reset state (see `measure`).
+DEFAULT_STEPS = 16
 
 
 def env_rollout(env, batch: int, n_steps: int):
@@ -82,26 +84,30 @@ def bare_rollout(env, batch: int, n_steps: int):
     return jax.jit(rollout)
 
 
-def timed_call(rollout, carry):
+def timed_call(rollout, carry) -> float:
     start = time.perf_counter()
-    carry = jax.block_until_ready(rollout(*carry))
-    return carry, time.perf_counter() - start
+    jax.block_until_ready(rollout(*carry))
+    return time.perf_counter() - start
 
 
 def measure(name: str, batch: int, n_steps: int, repeats: int) -> dict:
+    """Env and bare loops from the same reset states, the same number of steps, the same action law.
+
+    Every timed call restarts from those states: the physics cost depends on the state (a fallen Humanoid or
+    Hopper has fewer active contacts than a standing one), and only the env resets fallen bodies, so threading
+    the carry through the calls would compare different state distributions, not the wrapper's cost.
+    """
     env = registry.make(name)
     reset_key, env_key, bare_key = jax.random.split(jax.random.key(0), 3)
     states, _ = jax.jit(jax.vmap(env.reset))(jax.random.split(reset_key, batch))
     env_run, bare_run = env_rollout(env, batch, n_steps), bare_rollout(env, batch, n_steps)
-    # The bare loop starts from the same states, as data that came out of a jit (so no retrace later).
-    env_carry, _ = timed_call(env_run, (states, env_key))  # compile + warm-up
-    bare_carry, _ = timed_call(bare_run, (states.data, bare_key))
+    env_carry, bare_carry = (states, env_key), (states.data, bare_key)
+    timed_call(env_run, env_carry)  # compile + warm-up
+    timed_call(bare_run, bare_carry)
     env_times, bare_times = [], []
     for _ in range(repeats):  # interleaved, so that load from other processes hits both alike
-        env_carry, seconds = timed_call(env_run, env_carry)
-        env_times.append(seconds)
-        bare_carry, seconds = timed_call(bare_run, bare_carry)
-        bare_times.append(seconds)
+        env_times.append(timed_call(env_run, env_carry))
+        bare_times.append(timed_call(bare_run, bare_carry))
     env_sps = batch * n_steps / statistics.median(env_times)
     bare_sps = batch * n_steps / statistics.median(bare_times)
     return {
@@ -123,7 +129,7 @@ def mjx_rows(
     """One row per (MJX env, batch): env steps/s, bare mjx.step steps/s and the wrapper overhead in %.
 
     `envs`: names to measure (names that are not MJX envs are ignored; None: all five). `n_steps`: scan length
-    per timed call (None: `default_steps(batch)`). `smoke`: a quick check that it runs: halfcheetah_2x3 only
+    per timed call (None: DEFAULT_STEPS). `smoke`: a quick check that it runs: halfcheetah_2x3 only
     (unless `envs` names MJX envs), batch 2, 2 steps, 1 repeat.
     """
     names = MJX_ENVS if envs is None else tuple(n for n in envs if n in MJX_ENVS)
@@ -133,7 +139,7 @@ def mjx_rows(
     rows = []
     for name in names:
         for batch in batches:
-            rows.append(measure(name, int(batch), n_steps or default_steps(int(batch)), repeats))
+            rows.append(measure(name, int(batch), n_steps or DEFAULT_STEPS, repeats))
             r = rows[-1]
             print(
                 f"{name} batch {batch}: {r['steps_per_s']:,.0f} env steps/s, "
@@ -205,4 +211,5 @@ def main(argv=None) -> list[dict]:
 
 
 if __name__ == "__main__":
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>` prints where a run hangs
     main()

@@ -17,7 +17,7 @@ from mujoco import mjx
 
 from envs.mamujoco import base, graph
 
-# MaMuJoCo's default local categories per graph depth (agent_obsk = 1) and global (root) categories.
+# MaMuJoCo's default local categories per graph depth (agent_obsk = 1: own joints, then neighbours).
 LOCAL_CATEGORIES = (("qpos", "qvel"), ("qpos",))
 HUMANOID_LOCAL_CATEGORIES = (("qpos", "qvel", "cinert", "cvel", "qfrc_actuator", "cfrc_ext"), ("qpos",))
 BODY_WIDTH = {"cinert": 10, "cvel": 6, "cfrc_ext": 6}
@@ -106,7 +106,6 @@ class Locomotion(base.MJXEnv):
     def extra_cost(self, data: mjx.Data) -> jax.Array:
         return jnp.zeros((), jnp.float32)
 
-    # ----- MultiAgentEnv hooks -----
     def state_from(
         self, qpos: jax.Array, qvel: jax.Array, x_init: jax.Array | None = None
     ) -> LocomotionState:
@@ -115,6 +114,7 @@ class Locomotion(base.MJXEnv):
         x_init = data.qpos[self._x_qpos] if x_init is None else jnp.asarray(x_init, jnp.float32)
         return LocomotionState(data, jnp.zeros((), jnp.int32), x_init)
 
+    # ----- MultiAgentEnv hooks -----
     def reset_state(self, key: jax.Array) -> LocomotionState:
         qpos_noise, qvel_noise = self.reset_noise(key)
         return self.state_from(jnp.asarray(self.mj_model.qpos0, jnp.float32) + qpos_noise, qvel_noise)
