@@ -335,6 +335,54 @@ def test_dynamics_match_mujoco_c_stepping(name, qpos_tol, qvel_tol, horizon):
     assert max(one_qpos) < ONE_STEP_QPOS and max(one_qvel) < ONE_STEP_QVEL
 
 
+# Capped solvers (the speed options of BENCHMARKS.md) change the model that both steppers use: MJX still
+# follows mj_step of that MjModel. Measured over 25 steps (max qpos / qvel error): halfcheetah 4 / 4 7.1e-5 /
+# 7.0e-3 (C's float64 solver converges within 4 iterations there: its capped and default trajectories are
+# identical, while float32 MJX rarely meets the 1e-8 tolerance and would run all 100); humanoid 1 / 4 (Brax's
+# MJX humanoid) 2.4e-3 / 1.6e-1: one Newton step leaves an unconverged, more rounding-sensitive solution, and
+# the capped model is far from the default one (C qpos 0.28 apart), which the test checks too.
+CAPPED = [
+    ("halfcheetah_2x3", {"solver_iterations": 4, "ls_iterations": 4}, 1e-3, 5e-2),
+    ("humanoid_17x1", {"solver_iterations": 1, "ls_iterations": 4}, 1e-2, 5e-1),
+]
+
+
+@pytest.mark.parametrize("name,options,qpos_tol,qvel_tol", CAPPED)
+def test_capped_solver_dynamics_match_mujoco_c_stepping_of_the_same_model(name, options, qpos_tol, qvel_tol):
+    e = envs.make(name, **options)
+    assert (e.mj_model.opt.iterations, e.mj_model.opt.ls_iterations) == (
+        options["solver_iterations"],
+        options["ls_iterations"],
+    )
+    state = jax.jit(e.reset_state)(jax.random.PRNGKey(7))
+    steps = 25
+    actions = (
+        np.asarray(
+            jax.random.uniform(jax.random.PRNGKey(8), (steps, e.n_agents, e.act_dim), minval=-1, maxval=1)
+        )
+        * e.action_mask
+    )
+    _, c_qpos, c_qvel = c_trajectory(e, state, actions)
+    step = jax.jit(e.step_state)
+    mjx_qpos, mjx_qvel = [], []
+    s = state
+    for a in actions:
+        s, _, _ = step(s, jnp.asarray(a))
+        mjx_qpos.append(np.asarray(s.data.qpos))
+        mjx_qvel.append(np.asarray(s.data.qvel))
+    qpos_err = np.abs(np.array(mjx_qpos) - c_qpos).max()
+    qvel_err = np.abs(np.array(mjx_qvel) - c_qvel).max()
+    _, default_qpos, _ = c_trajectory(env(name), state, actions)
+    model_gap = np.abs(default_qpos - c_qpos).max()
+    print(
+        f"{name} {options}: max err qpos {qpos_err:.2e} qvel {qvel_err:.2e}; "
+        f"capped vs default C qpos {model_gap:.2e}"
+    )
+    assert qpos_err < qpos_tol and qvel_err < qvel_tol
+    if name == "humanoid_17x1":  # MJX follows the capped model, not the default one
+        assert qpos_err < model_gap / 10
+
+
 GYM_IDS = {"halfcheetah_2x3": "HalfCheetah-v5", "hopper_3x1": "Hopper-v5", "humanoid_17x1": "Humanoid-v5"}
 
 

@@ -73,11 +73,35 @@ def check_interval(env: str, option: str, value) -> tuple[float, float]:
     return low, high
 
 
-def load_model(file_name: str, timestep: float) -> mujoco.MjModel:
-    """Compile a shipped asset and check its timestep against the one the task is defined with."""
+def check_solver(env: str, solver_iterations, ls_iterations) -> tuple[int | None, int | None]:
+    """The two solver options: None keeps the asset's value, else an integer >= 1."""
+    return tuple(
+        None if value is None else check_int(env, option, value)
+        for option, value in (("solver_iterations", solver_iterations), ("ls_iterations", ls_iterations))
+    )
+
+
+def load_model(
+    file_name: str,
+    timestep: float,
+    solver_iterations: int | None = None,
+    ls_iterations: int | None = None,
+) -> mujoco.MjModel:
+    """Compile a shipped asset and check its timestep against the one the task is defined with.
+
+    `solver_iterations` / `ls_iterations` (None: the asset's, MuJoCo's defaults 100 / 50 unless the asset sets
+    them) overwrite `opt.iterations` / `opt.ls_iterations` of the MjModel before MJX sees it, so the C
+    reference stepping of the same MjModel uses them too. On a GPU at small batch each solver and
+    line-search iteration is a trip of a `while_loop` (a device -> host sync), so the iteration caps set the
+    batch-1 cost of a step (BENCHMARKS.md); Brax's MJX assets use 4 (HalfCheetah) and 1 / 4 (Humanoid).
+    """
     model = mujoco.MjModel.from_xml_path(os.path.join(ASSET_DIR, file_name))
     if not math.isclose(model.opt.timestep, timestep, rel_tol=1e-9):
         raise ValueError(f"{file_name}: timestep {model.opt.timestep} != expected {timestep}")
+    if solver_iterations is not None:
+        model.opt.iterations = solver_iterations
+    if ls_iterations is not None:
+        model.opt.ls_iterations = ls_iterations
     return model
 
 

@@ -58,7 +58,7 @@ class Locomotion(base.MJXEnv):
     terminate_when_unhealthy: bool = False
 
     def _build(self, partition, edges_fn, local_categories, global_items_fn, segments_fn, episode_length):
-        model = base.load_model(self.asset, self.timestep)
+        model = base.load_model(self.asset, self.timestep, *self.solver)
         joints = [name for part in partition for name in part]
         edges = edges_fn(model, joints)
         expand = lambda name, category: _joint_items(model, name, category)
@@ -190,6 +190,8 @@ class HalfCheetah(Locomotion):
         forward_reward_weight: float = 1.0,
         ctrl_cost_weight: float = 0.1,
         reset_noise_scale: float = 0.1,
+        solver_iterations: int | None = None,
+        ls_iterations: int | None = None,
     ):
         self.reward_type = base.check_reward(self.name, reward)
         episode_length = base.check_int(self.name, "episode_length", episode_length)
@@ -201,6 +203,7 @@ class HalfCheetah(Locomotion):
         )
         self.ctrl_cost_weight = base.check_float(self.name, "ctrl_cost_weight", ctrl_cost_weight)
         self.reset_noise_scale = base.check_float(self.name, "reset_noise_scale", reset_noise_scale)
+        self.solver = base.check_solver(self.name, solver_iterations, ls_iterations)
         self._build(
             self.partition,
             lambda model, joints: HALFCHEETAH_EDGES,
@@ -260,6 +263,8 @@ class Hopper3x1(Locomotion):
         healthy_z_range: tuple[float, float] = (0.7, math.inf),
         healthy_angle_range: tuple[float, float] = (-0.2, 0.2),
         reset_noise_scale: float = 5e-3,
+        solver_iterations: int | None = None,
+        ls_iterations: int | None = None,
     ):
         n = self.name
         self.reward_type = base.check_reward(n, reward)
@@ -277,6 +282,7 @@ class Hopper3x1(Locomotion):
         self.healthy_z_range = base.check_interval(n, "healthy_z_range", healthy_z_range)
         self.healthy_angle_range = base.check_interval(n, "healthy_angle_range", healthy_angle_range)
         self.reset_noise_scale = base.check_float(n, "reset_noise_scale", reset_noise_scale)
+        self.solver = base.check_solver(n, solver_iterations, ls_iterations)
         self._build(
             self.partition,
             graph.kinematic_edges,
@@ -376,6 +382,8 @@ class Humanoid17x1(Locomotion):
         terminate_when_unhealthy: bool = True,
         healthy_z_range: tuple[float, float] = (1.0, 2.0),
         reset_noise_scale: float = 1e-2,
+        solver_iterations: int | None = None,
+        ls_iterations: int | None = None,
     ):
         n = self.name
         self.reward_type = base.check_reward(n, reward)
@@ -393,6 +401,7 @@ class Humanoid17x1(Locomotion):
         )
         self.healthy_z_range = base.check_interval(n, "healthy_z_range", healthy_z_range)
         self.reset_noise_scale = base.check_float(n, "reset_noise_scale", reset_noise_scale)
+        self.solver = base.check_solver(n, solver_iterations, ls_iterations)
         self._build(
             self.partition,
             graph.kinematic_edges,

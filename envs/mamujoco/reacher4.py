@@ -51,6 +51,8 @@ class Reacher4x2x1(base.MJXEnv):
         coverage_bonus: float = 50.0,
         ctrl_cost_weight: float = 1.0,
         reset_noise_scale: float = 0.1,
+        solver_iterations: int | None = None,
+        ls_iterations: int | None = None,
     ):
         n = self.name
         self.reward_type = base.check_reward(n, reward)
@@ -62,11 +64,12 @@ class Reacher4x2x1(base.MJXEnv):
         self.coverage_bonus = base.check_float(n, "coverage_bonus", coverage_bonus, -math.inf)
         self.ctrl_cost_weight = base.check_float(n, "ctrl_cost_weight", ctrl_cost_weight)
         self.reset_noise_scale = base.check_float(n, "reset_noise_scale", reset_noise_scale)
+        self.solver = base.check_solver(n, solver_iterations, ls_iterations)
         angles = np.deg2rad(TARGET_ANGLES_DEG)
         self.targets = (
             np.stack([np.cos(angles), np.sin(angles)], axis=-1).astype(np.float32) * self.target_radius
         )
-        model = base.load_model(self.asset, self.timestep)
+        model = base.load_model(self.asset, self.timestep, *self.solver)
         self._tip_body = graph.body_id(model, "fingertip")
         n_targets = len(TARGET_ANGLES_DEG)
         layout = graph.StateLayout(
