@@ -12,11 +12,19 @@ Sections (each prints its rows as it goes; one markdown table is printed last an
    wall clock is projected from it (x100) unless --e2e-steps asks for more chunks to be run for real.
 4. Memory: replay-buffer bytes (computed) and the device's peak bytes in use after allocating the full
    5 seeds x 1M transitions for halfcheetah_6x1 and humanoid_17x1.
+5. Scaling over devices (issue 8): seed-iterations/s of CPIG for each device count in --scale-devices
+   (default 1, 2, 4, ... up to the local device count) and each seed count in --scale-seeds, the seeds
+   sharded over the devices (cpig_jax.sharding, as `run.py --devices N`).
+
+MuJoCo rows can be repeated per MJX solver setting (--solvers default,4x4: ITERATIONSxLS_ITERATIONS, the
+envs' solver_iterations / ls_iterations options; "default" keeps the asset's), CPIG-DM rows per denoising
+step count (--dm-steps 10,20).
 
 Timing: warm-up (compilation) excluded, `block_until_ready`, median of --repeats calls
 (experiments/bench_train).
-Usage: python experiments/bench_time.py [--sections 1,2,3,4] [--envs ...] [--algos ...] [--iters 200]
-       [--repeats 3] [--out FILE.md] [--smoke]
+Usage: python experiments/bench_time.py [--sections 1,2,3,4,5] [--envs ...] [--algos ...] [--iters 200]
+       [--repeats 3] [--solvers default,4x4] [--dm-steps 10] [--env-batches 4096] [--e2e-solver 4x4]
+       [--scale-seeds 5,10,20,40] [--scale-devices 1,2,4] [--out FILE.md] [--smoke]
 """
 
 from __future__ import annotations
@@ -51,63 +59,136 @@ def human_bytes(n: float) -> str:
     return f"{n:.1f} TB"
 
 
-def iteration_rows(env_names, algos, seeds, iters, repeats, smoke):
+MPE = ("navigation", "reference")
+
+
+def parse_solver(text: str) -> tuple[tuple[str, int], ...]:
+    """ "default" -> () (the asset's solver); "4x4" -> solver_iterations 4, ls_iterations 4 (env options)."""
+    if text == "default":
+        return ()
+    try:
+        iterations, ls = (int(v) for v in text.split("x"))
+    except ValueError:
+        raise SystemExit(
+            f"solver {text!r}: expected 'default' or ITERATIONSxLS_ITERATIONS, e.g. 4x4"
+        ) from None
+    return (("ls_iterations", ls), ("solver_iterations", iterations))
+
+
+def solver_name(options) -> str:
+    opts = dict(options)
+    if "solver_iterations" not in opts:
+        return "default"
+    return f"{opts['solver_iterations']}x{opts['ls_iterations']}"
+
+
+def iteration_config(env, algo, solver, n_dm, iters, smoke):
+    # Issue 7 times every algorithm at batch 256 (HATD3's HARL default would be 1000).
+    overrides = {"buffer_size": 100_000, "batch_size": 256, **(SMOKE if smoke else {}), "eval_episodes": 1}
+    env_options = parse_solver(solver)
+    if env not in MPE:
+        # The subtracted evaluation runs whole episodes: 200-step episodes keep it short (20 in the smoke
+        # test, whose buffer holds 400 steps). The per-iteration cost does not depend on the episode length
+        # (auto-reset runs every step).
+        env_options = (("episode_length", 20 if smoke else 200), *env_options)
+    if env_options:
+        overrides["env_options"] = tuple(sorted(env_options))
+    if n_dm is not None:
+        overrides["diffusion_steps"] = n_dm
+    return validate(
+        paper_config(
+            env,
+            algo=algo,
+            n_envs=1,
+            updates_per_step=1,
+            eval_every=iters,
+            warmup_steps=max(iters, overrides["batch_size"]),
+            total_steps=10 * iters,
+            **overrides,
+        )
+    )
+
+
+def iteration_rows(env_names, algos, seeds, iters, repeats, smoke, solvers=("default",), dm_steps=(10,)):
     rows = []
-    for env in env_names:
-        for algo in algos:
-            # Issue 7 times every algorithm at batch 256 (HATD3's HARL default would be 1000).
-            overrides = {
-                "buffer_size": 100_000,
-                "batch_size": 256,
-                **(SMOKE if smoke else {}),
-                "eval_episodes": 1,
-            }
-            if env not in ("navigation", "reference") and not smoke:
-                # The subtracted evaluation runs whole episodes: 200-step episodes keep it short. The
-                # per-iteration cost does not depend on the episode length (auto-reset runs every step).
-                overrides["env_options"] = (("episode_length", 200),)
-            config = validate(
-                paper_config(
-                    env,
-                    algo=algo,
-                    n_envs=1,
-                    updates_per_step=1,
-                    eval_every=iters,
-                    warmup_steps=max(iters, overrides.get("batch_size", 256)),
-                    total_steps=10 * iters,
-                    **overrides,
-                )
+    variants = [
+        (env, algo, solver, n_dm)
+        for env in env_names
+        for solver in (("default",) if env in MPE else solvers)
+        for algo in algos
+        for n_dm in (dm_steps if algo == "cpig_dm" else (None,))
+    ]
+    for env, algo, solver, n_dm in variants:
+        config = iteration_config(env, algo, solver, n_dm, iters, smoke)
+        for n in seeds if algo == "cpig" else seeds[:1]:
+            t = time_training(config, n, repeats)
+            paper = PAPER_MS.get(env, {}).get(algo)
+            rows.append(
+                {
+                    "section": "iteration",
+                    "env": env,
+                    "algo": algo if n_dm is None else f"{algo} (N={n_dm})",
+                    "solver": "-" if env in MPE else solver,
+                    "seeds": n,
+                    "ms": t.ms_per_iter,
+                    "paper_ms": paper,
+                    "speedup": paper / t.ms_per_iter if paper else None,
+                }
             )
-            for n in seeds if algo == "cpig" else seeds[:1]:
-                t = time_training(config, n, repeats)
-                paper = PAPER_MS.get(env, {}).get(algo)
-                rows.append(
-                    {
-                        "section": "iteration",
-                        "env": env,
-                        "algo": algo,
-                        "seeds": n,
-                        "ms": t.ms_per_iter,
-                        "paper_ms": paper,
-                        "speedup": paper / t.ms_per_iter if paper else None,
-                    }
-                )
-                print(f"[iter] {env} {algo} seeds={n}: {t.ms_per_iter:.3f} ms (paper {paper})", flush=True)
-                gc.collect()
+            print(
+                f"[iter] {env} {algo} solver={solver} dm={n_dm} seeds={n}: {t.ms_per_iter:.3f} ms "
+                f"(paper {paper})",
+                flush=True,
+            )
+            gc.collect()
     return rows
 
 
-def env_rows(smoke):
+def scaling_rows(env, seed_counts, device_counts, iters, repeats, smoke, solver="default"):
+    """Issue 8: CPIG seed-iterations/s with the seeds sharded over 1, 2, 4, ... devices."""
+    rows = []
+    config = iteration_config(env, "cpig", solver, None, iters, smoke)
+    for n_dev in device_counts:
+        for n in seed_counts:
+            if n % n_dev:
+                print(f"[scale] skip {n} seeds on {n_dev} devices (not divisible)", flush=True)
+                continue
+            t = time_training(config, n, repeats, devices=n_dev)
+            rate = n / (t.ms_per_iter / 1e3)
+            rows.append(
+                {
+                    "section": "scale",
+                    "env": env,
+                    "devices": n_dev,
+                    "seeds": n,
+                    "ms": t.ms_per_iter,
+                    "rate": rate,
+                }
+            )
+            print(
+                f"[scale] {env} devices={n_dev} seeds={n}: {t.ms_per_iter:.3f} ms, {rate:,.0f} seed-it/s",
+                flush=True,
+            )
+            gc.collect()
+    return rows
+
+
+def env_rows(smoke, batches=(4096,)):
     from experiments.bench_envs_mjx import mjx_rows
 
     rows = mjx_rows(
-        batches=(2,) if smoke else (4096,), repeats=1 if smoke else 3, smoke=smoke, envs=["halfcheetah_2x3"]
+        batches=(2,) if smoke else tuple(batches),
+        repeats=1 if smoke else 3,
+        smoke=smoke,
+        envs=["halfcheetah_2x3"],
     )
     return [{"section": "env", **r} for r in rows]
 
 
-def e2e_rows(n_seeds, chunks, smoke):
+def e2e_rows(n_seeds, chunks, smoke, solver="default"):
     overrides = {"total_steps": 1_000_000}
+    if parse_solver(solver):
+        overrides["env_options"] = tuple(sorted(parse_solver(solver)))
     if smoke:
         overrides = dict(
             SMOKE,
@@ -117,10 +198,10 @@ def e2e_rows(n_seeds, chunks, smoke):
             n_envs=2,
             updates_per_step=2,
             buffer_size=4000,
-            env_options=(("episode_length", 20),),
+            env_options=tuple(sorted((("episode_length", 20), *parse_solver(solver)))),
         )
     config = validate(paper_config("halfcheetah_6x1", **overrides))
-    env = envs.make(config.env)
+    env = envs.make(config.env, config.reward, **config.env_kwargs)
     trainer = make_trainer(config, env)
     state = trainer.init_batch(
         seed_keys(list(range(n_seeds))), stack_hparams([make_hparams(config)] * n_seeds)
@@ -145,6 +226,7 @@ def e2e_rows(n_seeds, chunks, smoke):
             "section": "e2e",
             "env": config.env,
             "seeds": n_seeds,
+            "solver": solver,
             "chunk_s": per_chunk,
             "projected_min": projected / 60,
             "chunks_timed": chunks,
@@ -201,13 +283,25 @@ def markdown(rows, command: str) -> str:
     it = [r for r in rows if r["section"] == "iteration"]
     if it:
         out += [
-            "| env | algo | seeds | ms / iteration | paper (A6000) ms | speed-up |",
-            "|---|---|---:|---:|---:|---:|",
+            "| env | algo | MJX solver | seeds | ms / iteration | paper (A6000) ms | speed-up |",
+            "|---|---|---|---:|---:|---:|---:|",
         ]
         for r in it:
             paper = f"{r['paper_ms']}" if r["paper_ms"] else "-"
             speed = f"{r['speedup']:.1f}x" if r["speedup"] else "-"
-            out.append(f"| {r['env']} | {r['algo']} | {r['seeds']} | {r['ms']:.3f} | {paper} | {speed} |")
+            name = f"| {r['env']} | {r['algo']} | {r['solver']} | {r['seeds']} |"
+            out.append(f"{name} {r['ms']:.3f} | {paper} | {speed} |")
+        out.append("")
+    scale = [r for r in rows if r["section"] == "scale"]
+    if scale:
+        out += [
+            "| env | devices | seeds | ms / iteration | seed-iterations / s |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        out += [
+            f"| {r['env']} | {r['devices']} | {r['seeds']} | {r['ms']:.3f} | {r['rate']:,.0f} |"
+            for r in scale
+        ]
         out.append("")
     for r in rows:
         if r["section"] == "env":
@@ -217,7 +311,8 @@ def markdown(rows, command: str) -> str:
             )
         if r["section"] == "e2e":
             out.append(
-                f"- end to end {r['env']} x {r['seeds']} seeds: {r['chunk_s']:.2f} s per 10k-step chunk "
+                f"- end to end {r['env']} x {r['seeds']} seeds, MJX solver {r['solver']}: "
+                f"{r['chunk_s']:.2f} s per 10k-step chunk "
                 f"(median of {r['chunks_timed']}), projected {r['projected_min']:.1f} min for 1M steps"
             )
         if r["section"] == "memory":
@@ -241,23 +336,50 @@ def main(argv=None):
         "--e2e-chunks", type=int, default=1, help="learning chunks of 10k steps timed for section 3"
     )
     p.add_argument("--mem-transitions", type=int, default=1_000_000)
+    p.add_argument("--solvers", default="default", help="MJX solver settings of section 1: default,4x4,...")
+    p.add_argument("--dm-steps", default="10", help="CPIG-DM denoising step counts of section 1")
+    p.add_argument("--env-batches", default="4096", help="batch sizes of section 2")
+    p.add_argument("--e2e-solver", default="default", help="MJX solver setting of section 3")
+    p.add_argument("--e2e-seeds", type=int, default=5)
+    p.add_argument("--scale-env", default="navigation")
+    p.add_argument("--scale-seeds", default="5,10,20,40")
+    p.add_argument("--scale-devices", default=None, help="default: 1, 2, 4, ... up to the local device count")
     p.add_argument("--out", type=Path)
     p.add_argument("--smoke", action="store_true", help="tiny sizes on CPU (tested)")
     args = p.parse_args(argv)
     sections = set(args.sections.split(","))
     seeds = [int(s) for s in args.seeds.split(",")]
     env_names, algos = args.envs.split(","), args.algos.split(",")
+    solvers = args.solvers.split(",")
+    for solver in [*solvers, args.e2e_solver]:
+        parse_solver(solver)  # bad settings fail before anything is compiled
+    dm_steps = [int(n) for n in args.dm_steps.split(",")]
+    n_local = jax.local_device_count()
+    if args.scale_devices:
+        scale_devices = [int(n) for n in args.scale_devices.split(",")]
+    else:
+        scale_devices = [1 << k for k in range(n_local.bit_length()) if 1 << k <= n_local]
+    if max(scale_devices) > n_local:
+        raise SystemExit(f"--scale-devices {args.scale_devices}: only {n_local} local device(s)")
+    scale_seeds = [int(n) for n in args.scale_seeds.split(",")]
     if args.smoke:
         env_names, seeds, args.iters, args.repeats = env_names[:1], [1, 2], 5, 1
+        scale_seeds = [4]
     rows = []
     if "1" in sections:
-        rows += iteration_rows(env_names, algos, seeds, args.iters, args.repeats, args.smoke)
+        rows += iteration_rows(
+            env_names, algos, seeds, args.iters, args.repeats, args.smoke, solvers=solvers, dm_steps=dm_steps
+        )
     if "2" in sections:
-        rows += env_rows(args.smoke)
+        rows += env_rows(args.smoke, [int(b) for b in args.env_batches.split(",")])
     if "3" in sections:
-        rows += e2e_rows(2 if args.smoke else 5, args.e2e_chunks, args.smoke)
+        rows += e2e_rows(2 if args.smoke else args.e2e_seeds, args.e2e_chunks, args.smoke, args.e2e_solver)
     if "4" in sections:
         rows += memory_rows(2 if args.smoke else 5, args.mem_transitions, args.smoke)
+    if "5" in sections:
+        rows += scaling_rows(
+            args.scale_env, scale_seeds, scale_devices, args.iters, args.repeats, args.smoke, args.e2e_solver
+        )
     table = markdown(
         rows, "python experiments/bench_time.py " + " ".join(argv if argv is not None else sys.argv[1:])
     )

@@ -79,12 +79,22 @@ def available_algos() -> list[str]:
     return ok
 
 
-def time_training(config: Config, n_seeds: int, repeats: int) -> Timing:
-    """Time one learning chunk of `config.iters_per_chunk` iterations for `n_seeds` vmapped seeds."""
+def time_training(config: Config, n_seeds: int, repeats: int, devices: int = 1) -> Timing:
+    """Time one learning chunk of `config.iters_per_chunk` iterations for `n_seeds` vmapped seeds.
+
+    `devices` > 1 shards the seeds over that many local devices (cpig_jax.sharding, as `--devices`).
+    """
     env = envs.make(config.env, config.reward, **config.env_kwargs)
     trainer = make_trainer(config, env)
     hparams = stack_hparams([make_hparams(config)] * n_seeds)
-    state = trainer.init_batch(seed_keys(list(range(n_seeds))), hparams)
+    keys = seed_keys(list(range(n_seeds)))
+    if devices > 1:
+        from cpig_jax import sharding
+
+        mesh = sharding.run_mesh(devices)
+        trainer = sharding.sharded_trainer(trainer, mesh)
+        keys, hparams = sharding.shard_runs((keys, hparams), mesh)
+    state = trainer.init_batch(keys, hparams)
     for _ in range(max(config.warmup_chunks, 1)):
         state, _ = trainer.train_chunk_batch(state, False)
     start = time.perf_counter()

@@ -18,3 +18,47 @@ def test_bench_time_smoke():
     assert "| navigation | cpig | 1 |" in proc.stdout and "| navigation | cpig | 2 |" in proc.stdout
     assert "memory halfcheetah_6x1 x 2 seeds: replay buffer" in proc.stdout
     assert "memory humanoid_17x1 x 2 seeds" in proc.stdout
+
+
+@pytest.mark.slow
+def test_bench_time_smoke_scaling_over_four_cpu_devices():
+    """Section 5 (issue 8) with 4 forced CPU devices: 4 seeds on 1 and on 4 devices, one row each."""
+    cmd = [
+        sys.executable,
+        "experiments/bench_time.py",
+        "--smoke",
+        "--sections",
+        "5",
+        "--scale-devices",
+        "1,4",
+    ]
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "PYTHONPATH": REPO,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+    }
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for n_dev in (1, 4):
+        assert f"| navigation | {n_dev} | 4 |" in proc.stdout, proc.stdout[-2000:]
+
+
+def test_bench_time_rejects_a_bad_solver_setting_before_compiling():
+    cmd = [sys.executable, "experiments/bench_time.py", "--smoke", "--solvers", "default,fast"]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode != 0 and "solver 'fast'" in proc.stderr
+
+
+def test_iteration_config_carries_the_solver_and_denoising_steps():
+    sys.path.insert(0, REPO)
+    from experiments.bench_time import iteration_config, parse_solver, solver_name
+
+    assert parse_solver("default") == () and solver_name(()) == "default"
+    assert solver_name(parse_solver("4x2")) == "4x2"
+    config = iteration_config("halfcheetah_2x3", "cpig_dm", "4x2", 20, iters=50, smoke=True)
+    assert dict(config.env_options) == {"solver_iterations": 4, "ls_iterations": 2, "episode_length": 20}
+    assert config.diffusion_steps == 20 and config.batch_size == 16 and config.eval_every == 50
+    nav = iteration_config("navigation", "cpig", "default", None, iters=50, smoke=False)
+    assert nav.env_options == () and nav.batch_size == 256 and nav.warmup_steps == 256
