@@ -137,7 +137,7 @@ def iteration_rows(env_names, algos, seeds, iters, repeats, smoke, solvers=("def
             )
             print(
                 f"[iter] {env} {algo} solver={solver} dm={n_dm} seeds={n}: {t.ms_per_iter:.3f} ms "
-                f"(paper {paper})",
+                f"(paper {paper}; compile + first chunk {t.compile_s:.0f} s)",
                 flush=True,
             )
             gc.collect()
