@@ -27,7 +27,7 @@ import time
 import jax
 
 import envs
-from cpig_jax.config import make_hparams
+from cpig_jax.config import make_hparams, validate
 from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
 from experiments.bench_time import iteration_config
 
@@ -80,10 +80,29 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--top", type=int, default=20)
+    p.add_argument("--n-envs", type=int, default=1, help="envs per seed (e2e loop: 10)")
+    p.add_argument(
+        "--updates-per-step", type=int, default=1, help="gradient updates per iteration (e2e loop: 10)"
+    )
     p.add_argument("--trace-dir", default=None, help="keep the raw trace here (default: a temp dir)")
     p.add_argument("--smoke", action="store_true", help="tiny networks (CPU test)")
     args = p.parse_args(argv)
     config = iteration_config(args.env, args.algo, args.solver, args.dm_steps, args.iters, args.smoke)
+    if args.n_envs != 1 or args.updates_per_step != 1:
+        # Algorithm 1's loop of section 3: n_envs env steps and updates_per_step updates per iteration.
+        steps = args.iters * args.n_envs
+        config = validate(
+            config.replace(
+                n_envs=args.n_envs,
+                updates_per_step=args.updates_per_step,
+                eval_every=steps,
+                total_steps=10 * steps,
+                warmup_steps=max(steps, config.batch_size),
+                buffer_size=max(
+                    config.buffer_size, 2 * args.n_envs * dict(config.env_options).get("episode_length", 25)
+                ),
+            )
+        )
     env = envs.make(config.env, config.reward, **config.env_kwargs)
     trainer = make_trainer(config, env)
     state = trainer.init_batch(
@@ -106,7 +125,8 @@ def main(argv=None):
         raise SystemExit(f"no perfetto_trace.json.gz under {trace_dir}")
     dev = jax.devices()[0]
     lines = [
-        f"# profile {args.env} {args.algo} solver={args.solver} seeds={args.seeds} on {dev.device_kind} "
+        f"# profile {args.env} {args.algo} solver={args.solver} seeds={args.seeds} n_envs={config.n_envs} "
+        f"updates/iteration={config.updates_per_step} on {dev.device_kind} "
         f"(jax {jax.__version__})",
         f"traced chunk: {n_iters} iterations (+ its evaluation) in {wall:.3f} s wall "
         f"({1e3 * wall / n_iters:.3f} ms per iteration, profiler overhead included)",
