@@ -161,14 +161,19 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         return state.replace(rollout=rollout, env_steps=state.env_steps + n_envs), (transition, stats)
 
     def learn_step(state: TrainState, key: jax.Array) -> tuple[TrainState, dict]:
-        def one_update(learner, k):
-            sample_key, update_key = jax.random.split(k)
-            batch = buffer.sample(state.buffer, sample_key, config.batch_size)
+        # The buffer does not change during an iteration's updates, so every update's batch is drawn up front
+        # in one vmapped sample (one set of gathers instead of updates_per_step sequential ones); the keys are
+        # those the update loop would have split, so the batches are the same.
+        sample_keys, update_keys = jnp.moveaxis(
+            jax.vmap(jax.random.split)(jax.random.split(key, config.updates_per_step)), 1, 0
+        )
+        batches = jax.vmap(lambda k: buffer.sample(state.buffer, k, config.batch_size))(sample_keys)
+
+        def one_update(learner, xs):
+            batch, update_key = xs
             return algo.update(learner, batch, update_key, state.hparams)
 
-        learner, metrics = jax.lax.scan(
-            one_update, state.learner, jax.random.split(key, config.updates_per_step)
-        )
+        learner, metrics = jax.lax.scan(one_update, state.learner, (batches, update_keys))
         return state.replace(learner=learner), jax.tree.map(jnp.mean, metrics)
 
     def off_policy_iteration(state: TrainState, learn: bool) -> tuple[TrainState, dict]:
