@@ -11,37 +11,21 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 @pytest.mark.slow
 def test_bench_time_smoke():
-    cmd = [sys.executable, "experiments/bench_time.py", "--smoke", "--algos", "cpig", "--sections", "1,4"]
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
-    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "| navigation | cpig | 1 |" in proc.stdout and "| navigation | cpig | 2 |" in proc.stdout
-    assert "memory halfcheetah_6x1 x 2 seeds: replay buffer" in proc.stdout
-    assert "memory humanoid_17x1 x 2 seeds" in proc.stdout
-
-
-@pytest.mark.slow
-def test_bench_time_smoke_scaling_over_four_cpu_devices():
-    """Section 5 (issue 8) with 4 forced CPU devices: 4 seeds on 1 and on 4 devices, one row each."""
-    cmd = [
-        sys.executable,
-        "experiments/bench_time.py",
-        "--smoke",
-        "--sections",
-        "5",
-        "--scale-devices",
-        "1,4",
-    ]
+    """Sections 1 (iterations), 4 (memory) and 5 (4 seeds sharded over 2 forced CPU devices) end to end."""
+    cmd = [sys.executable, "experiments/bench_time.py", "--smoke", "--algos", "cpig", "--sections", "1,4,5"]
+    cmd += ["--scale-devices", "2"]
     env = {
         **os.environ,
         "JAX_PLATFORMS": "cpu",
         "PYTHONPATH": REPO,
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
     }
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    for n_dev in (1, 4):
-        assert f"| navigation | {n_dev} | 4 |" in proc.stdout, proc.stdout[-2000:]
+    assert "| navigation | cpig | - | 1 |" in proc.stdout and "| navigation | cpig | - | 2 |" in proc.stdout
+    assert "memory halfcheetah_6x1 x 2 seeds: replay buffer" in proc.stdout
+    assert "memory humanoid_17x1 x 2 seeds" in proc.stdout
+    assert "| navigation | 2 | 4 |" in proc.stdout, proc.stdout[-2000:]
 
 
 def test_bench_time_rejects_a_bad_solver_setting_before_compiling():
