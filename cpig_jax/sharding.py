@@ -10,13 +10,14 @@ of a different per-device batch size.
 - `sharded_trainer(trainer, mesh)`: the same Trainer whose `init_batch` / `train_chunk_batch` take and
   return run-sharded state (the state is still donated).
 
-Multi-host (not tested here; no multi-host machine is lent): call `jax.distributed.initialize()` in every
-process before anything else touches JAX, then build the mesh over all hosts' devices with
-`run_mesh(len(jax.devices()), devices=jax.devices())`. The jitted chunk is unchanged. What differs is the
-host side: each process owns only its addressable shards, so the starting state must be built with
-`jax.make_array_from_process_local_data` (or every process passes the same full arrays to `shard_runs`,
-which `jax.device_put` accepts), and metrics / checkpoints need
-`jax.experimental.multihost_utils.process_allgather` before they are written by one process.
+Several processes (hosts): `initialize_multihost(...)` (= `jax.distributed.initialize`) in every process
+before anything else touches JAX, then `run_mesh(devices=jax.devices())` over all processes' devices. The
+jitted chunk is unchanged. Every process builds the same full host values (keys, hparams: they are cheap)
+and `shard_runs` puts each process's shards on its own devices; `gather_runs` brings metrics (or any
+run-sharded tree) back whole to every process (`process_allgather`). Tested with 2 processes x 2 CPU devices
+on one machine (tests/test_multihost.py); `run.py` itself is single-process (its checkpoints and outputs are
+written by one process from fully addressable arrays), so a multi-host run is driven by a script like that
+test's worker for now.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import jax
+import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from cpig_jax.trainer import Trainer
@@ -68,8 +70,29 @@ def run_sharding(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec(RUN_AXIS))
 
 
+def spans_processes(mesh: Mesh) -> bool:
+    """True when some of the mesh's devices belong to other processes (a multi-host mesh)."""
+    return any(d.process_index != jax.process_index() for d in mesh.devices.flat)
+
+
+def _put(x: Any, sharding: NamedSharding, multiprocess: bool) -> jax.Array:
+    if not multiprocess:
+        return jax.device_put(x, sharding)
+    # Onto devices of other processes device_put takes host values only (the same in every process), and
+    # typed PRNG keys travel as their raw key data.
+    if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        data = jax.device_put(np.asarray(jax.random.key_data(x)), sharding)
+        return jax.jit(
+            lambda d: jax.random.wrap_key_data(d, impl=jax.random.key_impl(x)), out_shardings=sharding
+        )(data)
+    return jax.device_put(np.asarray(x), sharding)
+
+
 def shard_runs(tree: Any, mesh: Mesh) -> Any:
-    """Every leaf's leading (run) axis sharded over `mesh`; 0-d leaves (no run axis) replicated."""
+    """Every leaf's leading (run) axis sharded over `mesh`; 0-d leaves (no run axis) replicated.
+
+    On a mesh spanning several processes every process must pass the same values.
+    """
     leaves = jax.tree.leaves(tree)
     sizes = {x.shape[0] for x in leaves if x.ndim > 0}
     if len(sizes) > 1:
@@ -77,7 +100,31 @@ def shard_runs(tree: Any, mesh: Mesh) -> Any:
     if sizes:
         check_runs_divisible(sizes.pop(), mesh.size)
     sharded, replicated = run_sharding(mesh), NamedSharding(mesh, PartitionSpec())
-    return jax.tree.map(lambda x: jax.device_put(x, sharded if x.ndim > 0 else replicated), tree)
+    multi = spans_processes(mesh)
+    return jax.tree.map(lambda x: _put(x, sharded if x.ndim > 0 else replicated, multi), tree)
+
+
+def gather_runs(tree: Any) -> Any:
+    """A run-sharded tree as whole host (numpy) arrays, in every process; typed keys as their key data."""
+    raw = jax.tree.map(
+        lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x, tree
+    )
+    if all(x.is_fully_addressable for x in jax.tree.leaves(raw)):
+        return jax.device_get(raw)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(raw, tiled=True)
+
+
+def initialize_multihost(coordinator_address: str, num_processes: int, process_id: int) -> None:
+    """`jax.distributed.initialize`, checked first: call in every process before anything else uses JAX."""
+    if not isinstance(num_processes, int) or num_processes < 1:
+        raise ValueError(f"num_processes={num_processes!r}: must be an integer >= 1")
+    if not isinstance(process_id, int) or not 0 <= process_id < num_processes:
+        raise ValueError(f"process_id={process_id!r}: must be an integer in [0, {num_processes})")
+    jax.distributed.initialize(
+        coordinator_address=coordinator_address, num_processes=num_processes, process_id=process_id
+    )
 
 
 def sharded_trainer(trainer: Trainer, mesh: Mesh) -> Trainer:
@@ -110,4 +157,14 @@ def sharded_trainer(trainer: Trainer, mesh: Mesh) -> Trainer:
     return trainer._replace(init_batch=checked(init_jit), train_chunk_batch=checked(chunk_jit))
 
 
-__all__ = ["RUN_AXIS", "run_mesh", "check_runs_divisible", "run_sharding", "shard_runs", "sharded_trainer"]
+__all__ = [
+    "RUN_AXIS",
+    "run_mesh",
+    "check_runs_divisible",
+    "run_sharding",
+    "spans_processes",
+    "shard_runs",
+    "gather_runs",
+    "initialize_multihost",
+    "sharded_trainer",
+]
