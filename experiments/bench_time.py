@@ -363,7 +363,7 @@ def main(argv=None):
         raise SystemExit(f"--scale-devices {args.scale_devices}: only {n_local} local device(s)")
     scale_seeds = [int(n) for n in args.scale_seeds.split(",")]
     if args.smoke:
-        env_names, seeds, args.iters, args.repeats = env_names[:1], [1, 2], 5, 1
+        env_names, seeds, args.iters, args.repeats = env_names[:1], [1], 5, 1
         scale_seeds = [4]
     rows = []
     if "1" in sections:

@@ -22,7 +22,7 @@ def test_bench_time_smoke():
     }
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "| navigation | cpig | - | 1 |" in proc.stdout and "| navigation | cpig | - | 2 |" in proc.stdout
+    assert "| navigation | cpig | - | 1 |" in proc.stdout  # several seeds: section 5 (4 seeds)
     assert "memory halfcheetah_6x1 x 2 seeds: replay buffer" in proc.stdout
     assert "memory humanoid_17x1 x 2 seeds" in proc.stdout
     assert "| navigation | 2 | 4 |" in proc.stdout, proc.stdout[-2000:]
