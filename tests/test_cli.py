@@ -35,8 +35,10 @@ FOUR_SEEDS = [*TINY, "--seeds", "4"]
 
 
 @pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("jax_cache")
+def cache_dir():
+    """The session's persistent compilation cache (tests/conftest.py), shared with the other tests and
+    both xdist workers."""
+    return os.environ["JAX_COMPILATION_CACHE_DIR"]
 
 
 def cli(args, cache_dir, **popen):

@@ -1,0 +1,105 @@
+"""One persistent JAX compilation cache for the whole test session, its subprocesses and xdist workers.
+
+Many tests build trainers (and envs) whose jitted programs have the same HLO but are new Python closures,
+so JAX's in-memory cache misses and XLA compiles them again; on CPU that is most of the suite's time. The
+persistent cache is keyed on the HLO (plus jax/jaxlib versions, backend and compile options), so a
+program compiled once anywhere in the session is loaded from disk afterwards, also by the `python -m ...`
+subprocesses (they inherit JAX_COMPILATION_CACHE_DIR) and by the other pytest-xdist worker.
+
+The directory is fresh for every session and removed at its end, so no result depends on what an earlier
+session (or another checkout) compiled. To reuse one across sessions on purpose (local iteration), set
+CPIG_TEST_JAX_CACHE_DIR to a directory of your choice; it is then kept.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+
+import jax
+import pytest
+
+KEEP_VAR = "CPIG_TEST_JAX_CACHE_DIR"
+CACHE_ENV = {
+    # Cache every program, however quick to compile: the tiny test configs compile in well under the
+    # default 1 s threshold, but one test file compiles hundreds of them.
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+}
+_CACHE_DIR = pytest.StashKey[str]()
+_WORKER_STATS = pytest.StashKey[list]()
+_stats = {"hits": 0, "misses": 0, "compile_s": 0.0}
+_owned_dir: str | None = None
+
+
+def _count_event(event: str, **_: object) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _stats["hits"] += 1
+    elif event == "/jax/compilation_cache/cache_misses":
+        _stats["misses"] += 1
+
+
+def _count_duration(event: str, duration_secs: float, **_: object) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        _stats["compile_s"] += duration_secs
+
+
+def _use_cache(cache_dir: str) -> None:
+    """Point this process (jax.config: JAX may have read the environment already) and its children
+    (environment variables) at `cache_dir`."""
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = cache_dir
+    os.environ.update(CACHE_ENV)
+    jax.config.update("jax_compilation_cache_dir", cache_dir)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    jax.monitoring.register_event_listener(_count_event)
+    jax.monitoring.register_event_duration_secs_listener(_count_duration)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    global _owned_dir
+    workerinput = getattr(config, "workerinput", None)
+    if workerinput is not None:  # an xdist worker: use the controller's directory
+        cache_dir = workerinput["jax_cache_dir"]
+    elif os.environ.get(KEEP_VAR):
+        cache_dir = os.environ[KEEP_VAR]
+        os.makedirs(cache_dir, exist_ok=True)
+    else:
+        cache_dir = _owned_dir = tempfile.mkdtemp(prefix="cpig_jax_test_cache_")
+    config.stash[_CACHE_DIR] = cache_dir
+    _use_cache(cache_dir)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_configure_node(node) -> None:
+    """xdist controller: hand each worker the session's cache directory."""
+    node.workerinput["jax_cache_dir"] = node.config.stash[_CACHE_DIR]
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error) -> None:
+    stats = getattr(node, "workeroutput", {}).get("jax_cache_stats")
+    if stats:
+        node.config.stash.setdefault(_WORKER_STATS, []).append(stats)
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    workeroutput = getattr(session.config, "workeroutput", None)
+    if workeroutput is not None:
+        workeroutput["jax_cache_stats"] = dict(_stats)
+
+
+def pytest_terminal_summary(terminalreporter, config: pytest.Config) -> None:
+    stats = [dict(_stats), *config.stash.get(_WORKER_STATS, [])]
+    hits, misses = (sum(s[k] for s in stats) for k in ("hits", "misses"))
+    compile_s = sum(s["compile_s"] for s in stats)
+    terminalreporter.write_line(
+        f"JAX persistent compilation cache (this process and xdist workers, not subprocesses): "
+        f"{hits} hits, {misses} misses; {compile_s:.0f} s compiling in XLA"
+    )
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if _owned_dir is not None and getattr(config, "workerinput", None) is None:
+        shutil.rmtree(_owned_dir, ignore_errors=True)
