@@ -22,11 +22,17 @@ RUN_ARGS ?= --env navigation --steps 20000 --seeds 2 --set warmup_steps=5000 --s
 run: $(STAMP)
 	JAX_PLATFORMS=$${JAX_PLATFORMS:-cpu} $(BIN)/python -m cpig_jax.run $(RUN_ARGS)
 
+# Two pytest-xdist workers (the CI machine has 2 cores; XLA compiles on one thread); tests/conftest.py keeps
+# each test module on one worker, hands out the heavy ones first and shares one compilation cache.
+# TEST_WORKERS=0 runs everything in this process.
+TEST_WORKERS ?= 2
+PYTEST := JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder
+
 test: $(STAMP)
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q tests
+	$(PYTEST) tests
 
 test-fast: $(STAMP)
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -m "not slow" tests
+	$(PYTEST) -m "not slow" tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check cpig_jax envs experiments tests

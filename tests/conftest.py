@@ -59,6 +59,7 @@ def _use_cache(cache_dir: str) -> None:
 
 def pytest_configure(config: pytest.Config) -> None:
     global _owned_dir
+    config.addinivalue_line("markers", "xdist_group(name): run these tests on one pytest-xdist worker")
     workerinput = getattr(config, "workerinput", None)
     if workerinput is not None:  # an xdist worker: use the controller's directory
         cache_dir = workerinput["jax_cache_dir"]
@@ -69,6 +70,35 @@ def pytest_configure(config: pytest.Config) -> None:
         cache_dir = _owned_dir = tempfile.mkdtemp(prefix="cpig_jax_test_cache_")
     config.stash[_CACHE_DIR] = cache_dir
     _use_cache(cache_dir)
+
+
+# --- pytest-xdist (`make test`: -n 2 --dist loadgroup --no-loadscope-reorder) ---
+# Each module runs whole on one worker, so that its module fixtures and functools-cached jitted functions
+# are built once; test_learning_baselines.py's six independent ~50 s tests are spread instead. The heavy
+# modules are handed out first, heaviest first (seconds on the 2-core machine, serial, 2026-12-13), so the
+# two workers end together instead of one finishing a long test alone.
+SPREAD = {"test_learning_baselines.py"}
+HEAVY_FIRST = [
+    "test_mamujoco_parity.py",  # ~190 s, MJX compiles
+    "test_bench_time.py",  # ~130 s, subprocess
+    "test_mamujoco_env.py",  # ~130 s, MJX compiles
+    "test_learning.py",  # ~120 s
+    "test_cli.py",  # ~110 s, subprocesses
+    "test_run_mujoco.py",  # ~95 s, subprocess
+    "test_trainer.py",  # ~75 s
+    "test_learning_baselines.py",  # 6 tests of 25-75 s
+    "test_sharding.py",  # ~50 s, subprocess
+]
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if getattr(config, "workerinput", None) is None:
+        return  # not an xdist worker: pytest's own order
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    for item in items:
+        if item.path.name not in SPREAD:
+            item.add_marker(pytest.mark.xdist_group(item.path.name))
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order otherwise
 
 
 @pytest.hookimpl(optionalhook=True)
@@ -94,6 +124,8 @@ def pytest_terminal_summary(terminalreporter, config: pytest.Config) -> None:
     stats = [dict(_stats), *config.stash.get(_WORKER_STATS, [])]
     hits, misses = (sum(s[k] for s in stats) for k in ("hits", "misses"))
     compile_s = sum(s["compile_s"] for s in stats)
+    if hits + misses == 0:
+        return  # nothing compiled (--collect-only, pure-Python tests)
     terminalreporter.write_line(
         f"JAX persistent compilation cache (this process and xdist workers, not subprocesses): "
         f"{hits} hits, {misses} misses; {compile_s:.0f} s compiling in XLA"
