@@ -95,10 +95,13 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if getattr(config, "workerinput", None) is None:
         return  # not an xdist worker: pytest's own order
     rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    for item in items:  # a module not listed but with slow tests: right after the listed ones
+        if item.get_closest_marker("slow") is not None:
+            rank.setdefault(item.path.name, len(HEAVY_FIRST))
     for item in items:
         if item.path.name not in SPREAD:
             item.add_marker(pytest.mark.xdist_group(item.path.name))
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order otherwise
+    items.sort(key=lambda item: rank.get(item.path.name, len(HEAVY_FIRST) + 1))  # stable: else file order
 
 
 @pytest.hookimpl(optionalhook=True)
