@@ -10,9 +10,7 @@ import jax
 import jax.numpy as jnp
 
 
-def td_target(
-    reward: jax.Array, terminal: jax.Array, next_q: jax.Array, gamma: jax.Array
-) -> jax.Array:
+def td_target(reward: jax.Array, terminal: jax.Array, next_q: jax.Array, gamma: jax.Array) -> jax.Array:
     """Eq. 7 target with clipped double-Q: y = r + gamma (1 - terminal) min_i Q_target_i(s', u').
 
     `next_q`: [2, B] target-critic values at the next state and next actions. Time-limit truncation is not
