@@ -42,7 +42,7 @@ import jax
 import envs
 from cpig_jax.config import make_hparams, paper_config, validate
 from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
-from experiments.bench_train import SMOKE, time_training
+from experiments.bench_train import SMOKE, time_training, warmed_up
 
 PAPER_MS = {  # Table II, RTX A6000: ms per training iteration
     "navigation": {"hatd3": 21, "cpig": 48, "cpig_dm": 316, "cpig_dpm": 166},
@@ -63,7 +63,8 @@ MPE = ("navigation", "reference")
 
 
 def parse_solver(text: str) -> tuple[tuple[str, int], ...]:
-    """ "default" -> () (the asset's solver); "4x4" -> solver_iterations 4, ls_iterations 4 (env options)."""
+    """ "default" -> () (the asset's solver); "4x4" -> solver_iterations 4, ls_iterations 4 (env options,
+    sorted by name as Config.env_options keeps them)."""
     if text == "default":
         return ()
     try:
@@ -73,13 +74,6 @@ def parse_solver(text: str) -> tuple[tuple[str, int], ...]:
             f"solver {text!r}: expected 'default' or ITERATIONSxLS_ITERATIONS, e.g. 4x4"
         ) from None
     return (("ls_iterations", ls), ("solver_iterations", iterations))
-
-
-def solver_name(options) -> str:
-    opts = dict(options)
-    if "solver_iterations" not in opts:
-        return "default"
-    return f"{opts['solver_iterations']}x{opts['ls_iterations']}"
 
 
 def iteration_config(env, algo, solver, n_dm, iters, smoke):
@@ -186,9 +180,10 @@ def env_rows(smoke, batches=(4096,)):
 
 
 def e2e_rows(n_seeds, chunks, smoke, solver="default"):
+    solver_options = parse_solver(solver)
     overrides = {"total_steps": 1_000_000}
-    if parse_solver(solver):
-        overrides["env_options"] = tuple(sorted(parse_solver(solver)))
+    if solver_options:
+        overrides["env_options"] = solver_options
     if smoke:
         overrides = dict(
             SMOKE,
@@ -198,16 +193,10 @@ def e2e_rows(n_seeds, chunks, smoke, solver="default"):
             n_envs=2,
             updates_per_step=2,
             buffer_size=4000,
-            env_options=tuple(sorted((("episode_length", 20), *parse_solver(solver)))),
+            env_options=tuple(sorted((("episode_length", 20), *solver_options))),
         )
     config = validate(paper_config("halfcheetah_6x1", **overrides))
-    env = envs.make(config.env, config.reward, **config.env_kwargs)
-    trainer = make_trainer(config, env)
-    state = trainer.init_batch(
-        seed_keys(list(range(n_seeds))), stack_hparams([make_hparams(config)] * n_seeds)
-    )
-    state, m = trainer.train_chunk_batch(state, False)
-    jax.block_until_ready(m)
+    trainer, state = warmed_up(config, n_seeds)
     state, m = trainer.train_chunk_batch(state, True)  # compile the learning chunk
     jax.block_until_ready(m)
     start = time.perf_counter()

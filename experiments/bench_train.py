@@ -79,10 +79,11 @@ def available_algos() -> list[str]:
     return ok
 
 
-def time_training(config: Config, n_seeds: int, repeats: int, devices: int = 1) -> Timing:
-    """Time one learning chunk of `config.iters_per_chunk` iterations for `n_seeds` vmapped seeds.
+def warmed_up(config: Config, n_seeds: int, devices: int = 1):
+    """The trainer for `config` and the state of seeds 0..n_seeds-1 after the random warm-up chunks.
 
-    `devices` > 1 shards the seeds over that many local devices (cpig_jax.sharding, as `--devices`).
+    The buffer then holds at least one batch, so the next chunk can learn. `devices` > 1 shards the seeds
+    over that many local devices (cpig_jax.sharding, as `run.py --devices`).
     """
     env = envs.make(config.env, config.reward, **config.env_kwargs)
     trainer = make_trainer(config, env)
@@ -97,6 +98,15 @@ def time_training(config: Config, n_seeds: int, repeats: int, devices: int = 1) 
     state = trainer.init_batch(keys, hparams)
     for _ in range(max(config.warmup_chunks, 1)):
         state, _ = trainer.train_chunk_batch(state, False)
+    return trainer, state
+
+
+def time_training(config: Config, n_seeds: int, repeats: int, devices: int = 1) -> Timing:
+    """Time one learning chunk of `config.iters_per_chunk` iterations for `n_seeds` vmapped seeds.
+
+    `devices` > 1 shards the seeds over that many local devices (cpig_jax.sharding, as `--devices`).
+    """
+    trainer, state = warmed_up(config, n_seeds, devices)
     start = time.perf_counter()
     state, metrics = trainer.train_chunk_batch(state, True)
     jax.block_until_ready(metrics)

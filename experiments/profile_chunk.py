@@ -26,10 +26,9 @@ import time
 
 import jax
 
-import envs
-from cpig_jax.config import make_hparams, validate
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.config import validate
 from experiments.bench_time import iteration_config
+from experiments.bench_train import warmed_up
 
 
 def summarise(trace_file: str, n_iters: int, top: int) -> list[str]:
@@ -103,13 +102,7 @@ def main(argv=None):
                 ),
             )
         )
-    env = envs.make(config.env, config.reward, **config.env_kwargs)
-    trainer = make_trainer(config, env)
-    state = trainer.init_batch(
-        seed_keys(list(range(args.seeds))), stack_hparams([make_hparams(config)] * args.seeds)
-    )
-    for _ in range(max(config.warmup_chunks, 1)):
-        state, _ = trainer.train_chunk_batch(state, False)
+    trainer, state = warmed_up(config, args.seeds)
     for _ in range(2):  # compile, then one warm run
         state, m = trainer.train_chunk_batch(state, True)
         jax.block_until_ready(m)

@@ -37,10 +37,10 @@ def test_bench_time_rejects_a_bad_solver_setting_before_compiling():
 
 def test_iteration_config_carries_the_solver_and_denoising_steps():
     sys.path.insert(0, REPO)
-    from experiments.bench_time import iteration_config, parse_solver, solver_name
+    from experiments.bench_time import iteration_config, parse_solver
 
-    assert parse_solver("default") == () and solver_name(()) == "default"
-    assert solver_name(parse_solver("4x2")) == "4x2"
+    assert parse_solver("default") == ()
+    assert parse_solver("4x2") == (("ls_iterations", 2), ("solver_iterations", 4))
     config = iteration_config("halfcheetah_2x3", "cpig_dm", "4x2", 20, iters=50, smoke=True)
     assert dict(config.env_options) == {"solver_iterations": 4, "ls_iterations": 2, "episode_length": 20}
     assert config.diffusion_steps == 20 and config.batch_size == 16 and config.eval_every == 50

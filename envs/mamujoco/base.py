@@ -91,9 +91,10 @@ def load_model(
 
     `solver_iterations` / `ls_iterations` (None: the asset's, MuJoCo's defaults 100 / 50 unless the asset sets
     them) overwrite `opt.iterations` / `opt.ls_iterations` of the MjModel before MJX sees it, so the C
-    reference stepping of the same MjModel uses them too. On a GPU at small batch each solver and
-    line-search iteration is a trip of a `while_loop` (a device -> host sync), so the iteration caps set the
-    batch-1 cost of a step (BENCHMARKS.md); Brax's MJX assets use 4 (HalfCheetah) and 1 / 4 (Humanoid).
+    reference stepping of the same MjModel uses them too. MJX runs the solver as a `while_loop` (vmapped envs
+    stop together) and each iteration's line search as a scan of `ls_iterations` steps, so at small batch,
+    where a step is a chain of small kernels, the caps set its cost (BENCHMARKS.md); Brax's MJX assets use
+    4 (HalfCheetah) and 1 / 4 (Humanoid).
     """
     model = mujoco.MjModel.from_xml_path(os.path.join(ASSET_DIR, file_name))
     if not math.isclose(model.opt.timestep, timestep, rel_tol=1e-9):
