@@ -64,9 +64,16 @@ class Config:
     rho: float = 7.0
     n_boundaries: int = 40  # M
     sample_steps: int = 1  # consistency sampling steps when acting (1 = one-step generation)
+    ref_loss: str = "reconstruction"  # eq. 12 form: "reconstruction" (CPQL online) | "consistency" (choice)
     ref_weighting: str = "uniform"  # lambda(tau) in eq. 12: "uniform" | "karras"
+    reference_margin: float = 0.1  # B+ needs R >= Q + margin (reward units) (choice; SPEC 1.5 has margin 0)
+    reference_baseline: bool = True  # B+ also needs the empirical R above the batch's mean one (choice)
+    eval_candidates: int = 50  # K joint candidates scored by the critic at evaluation (1 = one sample) [CPQL]
+    train_candidates: int = 1  # the same selection when acting in the training envs (1 = off) (choice)
+    candidate_selection: str = "argmax"  # "argmax" of min_i Q_target_i, or "softmax" over it as CPQL (choice)
     reference_bootstrap: bool = True  # R of a time-limited episode + gamma^k min Q_target at its end (choice)
     q_normalize: bool = True  # divide the policy loss by stop_grad(mean |Q|) (CPQL/TD3+BC style) (choice)
+    q_norm_floor: float = 1.0  # normaliser is max(mean |Q|, floor): a small Q keeps a small Q term (choice)
     grad_clip: float = 2.0  # global-norm gradient clip [CPQL]
     dead_code_threshold: float = 0.0  # restart codes whose EMA count falls below this (0 = off)
     # --- float hyperparameters: defaults of HParams (sweepable) ---
@@ -237,6 +244,8 @@ def validate(config: Config) -> Config:
         "encoder_hidden",
         "n_boundaries",
         "sample_steps",
+        "eval_candidates",
+        "train_candidates",
     )
     if isinstance(config.seed, bool) or not isinstance(config.seed, int) or config.seed < 0:
         raise ConfigError(f"seed={config.seed!r}: must be an integer >= 0")
@@ -266,6 +275,14 @@ def validate(config: Config) -> Config:
         raise ConfigError(f"dead_code_threshold={config.dead_code_threshold!r}: must be >= 0")
     if config.ref_weighting not in ("uniform", "karras"):
         raise ConfigError(f"ref_weighting={config.ref_weighting!r}: allowed: uniform, karras")
+    if config.ref_loss not in ("reconstruction", "consistency"):
+        raise ConfigError(f"ref_loss={config.ref_loss!r}: allowed: reconstruction, consistency")
+    if config.candidate_selection not in ("argmax", "softmax"):
+        raise ConfigError(f"candidate_selection={config.candidate_selection!r}: allowed: argmax, softmax")
+    for name in ("q_norm_floor", "reference_margin"):
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+            raise ConfigError(f"{name}={value!r}: must be a number >= 0")
     for name in ("critic_hidden", "decoder_hidden"):
         value = getattr(config, name)
         if not value or not all(isinstance(v, int) and v >= 1 for v in value):

@@ -21,6 +21,7 @@ import numpy as np
 from cpig_jax.nn import MLP, mish
 
 WEIGHTINGS = ("uniform", "karras")
+REFERENCE_LOSSES = ("consistency", "reconstruction")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,7 +220,7 @@ def reference_loss(
     schedule: ConsistencySchedule,
     weighting: str = "uniform",
 ) -> jax.Array:
-    """Per-sample self-reference loss of eq. 12 (CPQL's consistency-training loss), shape obs.shape[:-1].
+    """Per-sample self-reference loss of eq. 12 in its consistency-training form, shape obs.shape[:-1].
 
     n ~ U{1..M-1} and z ~ N(0, I) per sample; online = f_params(o, u + k_{n+1} z, k_{n+1}),
     target = stop_gradient(f_ema(o, u + k_n z, k_n)); loss = lambda(k_n) * mean over action dims of
@@ -245,3 +246,36 @@ def reference_loss(
     target = jax.lax.stop_gradient(target)
     sq_err = jnp.mean((online - target) ** 2, axis=-1)
     return reference_weighting(tau_target, weighting, schedule.sigma_data) * sq_err
+
+
+def reconstruction_reference_loss(
+    net: ConsistencyNet,
+    params: dict,
+    obs: jax.Array,
+    actions: jax.Array,
+    psi: jax.Array,
+    guide_mask: jax.Array,
+    key: jax.Array,
+    schedule: ConsistencySchedule,
+    weighting: str = "uniform",
+) -> jax.Array:
+    """Per-sample self-reference loss of eq. 12 in its reconstruction form (CPQL's online `recon_loss`).
+
+    n ~ U{2..M} and z ~ N(0, I) per sample; loss = lambda(k_n) * mean over action dims of
+    (f_params(o, u + k_n z, k_n) - u)^2, u the reference action. Unlike the consistency form, every
+    level k_2..k_M = T is pulled onto the reference action directly, so the one-step action f(o, u^T, T)
+    that the agents execute moves toward it (tests/test_consistency.py measures both forms). k_1 = eps is
+    left out: there f is the identity and the loss is 0 whatever the params. Same mean over action dims
+    and same lambda as `reference_loss`; the trainer applies the B+ mask.
+    """
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting={weighting!r} is not supported; allowed: {WEIGHTINGS}")
+    index_key, noise_key = jax.random.split(key)
+    boundaries = karras_boundaries(schedule)
+    tau = boundaries[jax.random.randint(index_key, obs.shape[:-1], 1, schedule.n_boundaries)]
+    noise = jax.random.normal(noise_key, actions.shape, actions.dtype)
+    denoised = consistency_fn(
+        net, params, obs, actions + tau[..., None] * noise, psi, guide_mask, tau, schedule
+    )
+    sq_err = jnp.mean((denoised - actions) ** 2, axis=-1)
+    return reference_weighting(tau, weighting, schedule.sigma_data) * sq_err

@@ -24,24 +24,45 @@ def critic_loss(q: jax.Array, target: jax.Array) -> jax.Array:
     return jnp.sum(jnp.mean(jnp.square(q - jax.lax.stop_gradient(target)[None]), axis=-1))
 
 
-def policy_loss(q_new: jax.Array, normalize: bool) -> jax.Array:
+def policy_loss(q_new: jax.Array, normalize: bool, floor: float = 1.0) -> jax.Array:
     """Eq. 6 (MADDPG-style): -E[Q(s, u_a ~ pi_a(o_a), u_-a from the buffer)] for one agent; `q_new`: [B].
 
-    With `normalize`, divided by stop_grad(mean |Q|) so that eta and alpha keep their meaning whatever the
-    reward scale (CPQL / TD3+BC practice; a choice, see README).
+    With `normalize`, divided by stop_grad(max(mean |Q|, floor)) so that eta and alpha keep their meaning
+    whatever the reward scale (CPQL / TD3+BC practice; a choice, see README). The floor matters on sparse
+    rewards: before the first reward Q is critic noise near 0, and dividing by its own size would turn that
+    noise into a unit-strength gradient that dwarfs alpha * L_ref; with the floor the Q term stays as small
+    as Q is (|loss| <= mean |Q| / floor).
     """
     loss = -jnp.mean(q_new)
     if normalize:
-        loss = loss / jax.lax.stop_gradient(jnp.maximum(jnp.mean(jnp.abs(q_new)), 1e-6))
+        loss = loss / jax.lax.stop_gradient(jnp.maximum(jnp.mean(jnp.abs(q_new)), floor))
     return loss
 
 
-def reference_mask(returns_to_go: jax.Array, q_policy: jax.Array) -> jax.Array:
-    """Self-reference set B+ (SPEC 1.5): 1 where the stored return-to-go R >= Q(o, u_a ~ pi_a).
+def reference_mask(
+    returns_to_go: jax.Array,
+    q_policy: jax.Array,
+    margin: float = 0.0,
+    baseline_returns: jax.Array | None = None,
+) -> jax.Array:
+    """Self-reference set B+ (SPEC 1.5 with a margin; README, design choices), per sample.
 
-    Transitions whose episode has not ended carry R = -inf and never enter.
+    1 where the return-to-go R (bootstrapped at a time limit, when the learner does so) satisfies
+    R >= Q(o, u_a ~ pi_a) + margin and, given `baseline_returns` (the empirical returns, same shape), where
+    that empirical return is above the mean of the batch's finite ones (the trailing axis). Transitions
+    whose episode has not ended carry R = -inf and never enter. The paper's rule is margin 0 without the
+    baseline; with it, about half of every batch enters on a sparse task before any reward (R = 0, or
+    the critic's own tail value, against Q that is critic noise around 0), and the reference loss then
+    clones warm-up and random actions. The baseline asks a transition to have earned more than the others
+    did, so while every empirical return is equal (no reward seen yet) nothing enters.
     """
-    return (returns_to_go >= jax.lax.stop_gradient(q_policy)).astype(jnp.float32)
+    mask = returns_to_go >= jax.lax.stop_gradient(q_policy) + margin
+    if baseline_returns is not None:
+        finite = jnp.isfinite(baseline_returns)
+        total = jnp.sum(jnp.where(finite, baseline_returns, 0.0), axis=-1, keepdims=True)
+        mean = total / jnp.maximum(jnp.sum(finite, axis=-1, keepdims=True), 1)
+        mask = mask & (baseline_returns > mean)
+    return mask.astype(jnp.float32)
 
 
 def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:

@@ -25,10 +25,15 @@ class PolicyModel(NamedTuple):
     init: Callable
     sample: Callable
     reference_loss: Callable
+    stochastic: bool = True  # False: `sample` ignores its key, so candidate actions would all be equal
 
 
 def consistency_policy(config: Config, act_dim: int) -> PolicyModel:
-    """CPIG's consistency-model policy f_theta (eq. 4), one-step (or `sample_steps`) generation."""
+    """CPIG's consistency-model policy f_theta (eq. 4), one-step (or `sample_steps`) generation.
+
+    Its reference loss is eq. 12 in the form `config.ref_loss` names: "reconstruction" (default, CPQL's
+    online loss: every level pulled onto the reference action) or "consistency" (consistency training
+    against the EMA model one level below)."""
     schedule = consistency.ConsistencySchedule(
         sigma_data=config.sigma_data,
         eps=config.eps,
@@ -51,6 +56,10 @@ def consistency_policy(config: Config, act_dim: int) -> PolicyModel:
         )
 
     def reference_loss(params, ema_params, obs, actions, psi, mask, key):
+        if config.ref_loss == "reconstruction":
+            return consistency.reconstruction_reference_loss(
+                net, params, obs, actions, psi, mask, key, schedule, weighting=config.ref_weighting
+            )
         return consistency.reference_loss(
             net, params, ema_params, obs, actions, psi, mask, key, schedule, weighting=config.ref_weighting
         )
@@ -94,7 +103,7 @@ def deterministic_policy(config: Config, act_dim: int) -> PolicyModel:
         del ema_params, key
         return jnp.mean((sample(params, obs, psi, mask, None) - actions) ** 2, axis=-1)
 
-    return PolicyModel(init, sample, reference_loss)
+    return PolicyModel(init, sample, reference_loss, stochastic=False)
 
 
 def diffusion_policy(config: Config, act_dim: int, sampler: str) -> PolicyModel:
@@ -144,6 +153,22 @@ def make_policy(config: Config, act_dim: int) -> PolicyModel:
     if config.algo == "cpig_dpm":
         return diffusion_policy(config, act_dim, "dpm")
     return consistency_policy(config, act_dim)
+
+
+SELECTIONS = ("argmax", "softmax")
+
+
+def select_candidate(candidates: jax.Array, q: jax.Array, key: jax.Array, rule: str) -> jax.Array:
+    """Action selection among K candidates (CPQL's `sample_action`): candidates [K, ...], scores q [K].
+
+    "argmax": the candidate the critic scores highest; "softmax": one drawn with probabilities softmax(q),
+    as CPQL does (with unnormalised Q, so on large reward scales it is close to argmax).
+    """
+    if rule == "argmax":
+        return candidates[jnp.argmax(q)]
+    if rule == "softmax":
+        return candidates[jax.random.categorical(key, q)]
+    raise ValueError(f"rule={rule!r}: allowed: {', '.join(SELECTIONS)}")
 
 
 def tree_ema(ema: jax.Array, new: jax.Array, decay: jax.Array):

@@ -104,8 +104,13 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         """Exploring policy actions of every training env, or uniform random ones in warm-up chunks."""
         if learn:
             act_keys = jax.random.split(key, n_envs)
-            return jax.vmap(algo.act, in_axes=(None, 0, 0, None, None))(
-                state.learner, state.rollout.obs_history, act_keys, state.hparams, True
+            return jax.vmap(algo.act, in_axes=(None, 0, 0, 0, None, None))(
+                state.learner,
+                state.rollout.obs_history,
+                state.rollout.global_state,
+                act_keys,
+                state.hparams,
+                True,
             )
         return jax.vmap(env.random_actions)(jax.random.split(key, n_envs))
 
@@ -202,27 +207,29 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
     iteration = on_policy_iteration if on_policy else off_policy_iteration
 
     def evaluate(state: TrainState, key: jax.Array) -> dict:
-        """`eval_episodes` episodes in parallel, deterministic mask M = 1, no exploration noise."""
+        """`eval_episodes` episodes in parallel, deterministic mask M = 1, no exploration noise; CPIG's
+        consistency and diffusion policies choose among `eval_candidates` samples with the critic."""
         n = config.eval_episodes
         reset_key, key = jax.random.split(key)
         env_state, ro = reset_rollout(env, reset_key, n, h)
 
         def step(carry, k):
-            env_state, history, ret, alive, infos = carry
+            env_state, history, global_state, ret, alive, infos = carry
             act_key, step_key = jax.random.split(k)
-            actions = jax.vmap(algo.act, in_axes=(None, 0, 0, None, None))(
-                state.learner, history, jax.random.split(act_key, n), state.hparams, False
+            actions = jax.vmap(algo.act, in_axes=(None, 0, 0, 0, None, None))(
+                state.learner, history, global_state, jax.random.split(act_key, n), state.hparams, False
             )
             env_state, ts = jax.vmap(env.step)(env_state, actions, jax.random.split(step_key, n))
             ret = ret + alive * ts.reward
             ended = alive * ts.done
             infos = {k: v + ended * ts.info[k] for k, v in infos.items()}
             alive = alive * (1.0 - ts.done)
-            return (env_state, push_history(history, ts.obs, ts.done), ret, alive, infos), None
+            history = push_history(history, ts.obs, ts.done)
+            return (env_state, history, ts.global_state, ret, alive, infos), None
 
         infos = {k: jnp.zeros((n,)) for k in scalar_info}
-        carry = (env_state, ro.obs_history, jnp.zeros((n,)), jnp.ones((n,)), infos)
-        (_, _, returns, _, infos), _ = jax.lax.scan(step, carry, jax.random.split(key, env.episode_length))
+        carry = (env_state, ro.obs_history, ro.global_state, jnp.zeros((n,)), jnp.ones((n,)), infos)
+        (_, _, _, returns, _, infos), _ = jax.lax.scan(step, carry, jax.random.split(key, env.episode_length))
         out = {"eval_return": jnp.mean(returns), "eval_return_std": jnp.std(returns)}
         out.update({f"eval_{k}": jnp.mean(v) for k, v in infos.items()})
         return out

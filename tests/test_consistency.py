@@ -11,6 +11,7 @@ from cpig_jax.consistency import (
     consistency_fn,
     init_consistency_params,
     karras_boundaries,
+    reconstruction_reference_loss,
     reference_loss,
     sample_actions,
     sampling_taus,
@@ -24,6 +25,7 @@ NET = ConsistencyNet(act_dim=ACT_DIM, hidden=32)
 
 # Jitted once per static setting: eager op-by-op dispatch is what makes small tests slow on CPU.
 ref_loss = jax.jit(reference_loss, static_argnames=("net", "schedule", "weighting"))
+recon_loss = jax.jit(reconstruction_reference_loss, static_argnames=("net", "schedule", "weighting"))
 cons_fn = jax.jit(consistency_fn, static_argnames=("net", "schedule"))
 init_params = jax.jit(init_consistency_params, static_argnames=("net", "obs_dim", "code_dim"))
 
@@ -196,3 +198,80 @@ def test_default_net_input_layout_and_agent_vmap():
     sample = jax.vmap(lambda p, k: sample_actions(net, p, obs, psi, mask, k, SCHEDULE))
     actions = jax.jit(sample)(stacked, keys)
     assert actions.shape == (2, BATCH, ACT_DIM)
+
+
+@pytest.mark.parametrize("weighting", ["uniform", "karras"])
+def test_reconstruction_loss_by_hand(weighting):
+    """||f(o, u + k_n z, k_n) - u||^2 (mean over action dims) times lambda(k_n), n ~ U{2..M}: rebuilt here
+    from the same key split, the boundaries and consistency_fn."""
+    params = _params()
+    obs, psi, actions, mask = _inputs()
+    key = jax.random.key(3)
+    got = recon_loss(NET, params, obs, actions, psi, mask, key, SCHEDULE, weighting)
+    index_key, noise_key = jax.random.split(key)
+    idx = jax.random.randint(index_key, (BATCH,), 1, SCHEDULE.n_boundaries)
+    assert int(idx.min()) >= 1  # k_1 = eps never drawn (f is the identity there)
+    tau = karras_boundaries(SCHEDULE)[idx]
+    noise = jax.random.normal(noise_key, actions.shape)
+    denoised = cons_fn(NET, params, obs, actions + tau[:, None] * noise, psi, mask, tau, SCHEDULE)
+    lam = 1.0 if weighting == "uniform" else tau**-2 + 1.0 / SCHEDULE.sigma_data**2
+    np.testing.assert_allclose(got, lam * np.mean((denoised - actions) ** 2, axis=-1), rtol=1e-5)
+    # At the top level T the target is the reference action itself (no EMA model involved).
+    assert got.shape == (BATCH,) and np.all(np.asarray(got) >= 0)
+
+
+def _one_step_distance_after_training(form: str, n_updates: int) -> tuple[float, float]:
+    """Train F_theta with the reference loss ALONE (eta = 0) on fixed (observation, reference action) pairs;
+    return the mean distance |a - u_ref| of the one-step actions a = f(o, u^T, T) that `sample_actions`
+    executes, before and after `n_updates` Adam steps (lr 5e-4, clip 2, EMA 0.995 as the learner)."""
+    import optax
+
+    net = ConsistencyNet(act_dim=2, hidden=64)
+    obs_key, act_key, init_key = jax.random.split(jax.random.key(0), 3)
+    obs = jax.random.normal(obs_key, (32, 4))
+    ref = jax.random.uniform(act_key, (32, 2), minval=-0.8, maxval=0.8)
+    psi, mask = jnp.zeros((32, 0)), jnp.ones((32,))
+    params = init_consistency_params(net, init_key, 4, 0)
+    tx = optax.chain(optax.clip_by_global_norm(2.0), optax.adam(5e-4))
+
+    def loss(p, ema, key):
+        if form == "reconstruction":
+            return jnp.mean(reconstruction_reference_loss(net, p, obs, ref, psi, mask, key, SCHEDULE))
+        return jnp.mean(reference_loss(net, p, ema, obs, ref, psi, mask, key, SCHEDULE))
+
+    def update(carry, key):
+        p, ema, opt = carry
+        updates, opt = tx.update(jax.grad(loss)(p, ema, key), opt, p)
+        p = optax.apply_updates(p, updates)
+        return (p, jax.tree.map(lambda e, n: 0.995 * e + 0.005 * n, ema, p), opt), None
+
+    def distance(p):
+        keys = jax.random.split(jax.random.key(7), 16)
+        a = jax.vmap(lambda k: sample_actions(net, p, obs, psi, mask, k, SCHEDULE))(keys)
+        return jnp.mean(jnp.linalg.norm(a - ref, axis=-1))
+
+    @jax.jit
+    def run(p):
+        (trained, _, _), _ = jax.lax.scan(
+            update, (p, p, tx.init(p)), jax.random.split(jax.random.key(1), n_updates)
+        )
+        return distance(p), distance(trained)
+
+    before, after = run(params)
+    return float(before), float(after)
+
+
+def test_reference_loss_moves_the_executed_one_step_actions():
+    """The mechanism, not the formula: does eq. 12 pull the actions the agents execute (one step at T)
+    toward the reference actions? Measured (CPU, 2026-12-15): mean distance 0.683 at init; after 900
+    updates the reconstruction form reaches 0.19 (0.29 after 600, 0.13 after 1200), while the
+    consistency-training form stays at 0.665 (0.662 after 1200): its pull reaches T only through M - 1
+    EMA-coupled levels. The default `ref_loss` is the form that passes."""
+    from cpig_jax.config import Config
+
+    before, recon = _one_step_distance_after_training("reconstruction", 900)
+    _, consistency = _one_step_distance_after_training("consistency", 900)
+    assert before > 0.6
+    assert recon < 0.25
+    assert consistency > 0.55  # documents why the consistency form is not the default
+    assert Config().ref_loss == "reconstruction"

@@ -42,3 +42,38 @@ def test_reference_mask_and_masked_mean():
 
 def test_actor_loss_weights():
     assert float(losses.actor_loss(jnp.array(2.0), jnp.array(10.0), 1.0, 0.05)) == 2.5
+
+
+def test_policy_loss_floor_keeps_small_q_small():
+    # Sparse rewards before the first success: Q is critic noise of size ~1e-4. Divided by its own size
+    # (floor 1e-6, the old behaviour) the Q term is unit-strength; with the floor 1 it is as small as Q.
+    q = jnp.array([1e-4, -3e-4, 2e-4])  # mean 0, mean |Q| = 2e-4
+    q = q + 1e-4  # mean 1e-4, mean |Q| = (2 + 2 + 3) / 3 * 1e-4
+    noise_level = float(losses.policy_loss(q, normalize=True, floor=1e-6))
+    np.testing.assert_allclose(noise_level, -1e-4 / (7e-4 / 3), rtol=1e-5)  # ~ -0.43: unit strength
+    floored = float(losses.policy_loss(q, normalize=True, floor=1.0))
+    np.testing.assert_allclose(floored, -1e-4, rtol=1e-5)
+    grad = jax.grad(lambda x: losses.policy_loss(x, True, 1.0))(q)
+    np.testing.assert_allclose(grad, [-1 / 3] * 3, rtol=1e-6)  # the gradient of -mean(Q), not of -mean/2e-4
+    # Above the floor the normalisation is unchanged.
+    big = jnp.array([2.0, -4.0])
+    np.testing.assert_allclose(losses.policy_loss(big, True, 1.0), 1.0 / 3.0)
+
+
+def test_reference_mask_margin_and_batch_baseline():
+    rtg = jnp.array([5.0, 4.05, 1.0, -jnp.inf])
+    q = jnp.array([4.0, 4.0, -3.0, -100.0])
+    np.testing.assert_array_equal(losses.reference_mask(rtg, q, margin=0.1), [1.0, 0.0, 1.0, 0.0])
+    # Baseline: mean of the finite empirical returns (5 + 4.05 + 1) / 3 = 3.35; only 5 and 4.05 beat it.
+    np.testing.assert_array_equal(
+        losses.reference_mask(rtg, q, margin=0.0, baseline_returns=rtg), [1.0, 1.0, 0.0, 0.0]
+    )
+    # Sparse task before any reward: every empirical return is 0 and Q is noise around 0 (R = Q = 0 would
+    # let about half in under the paper's R >= Q): nothing enters.
+    zeros = jnp.zeros(6)
+    q_noise = jnp.array([-0.3, 0.2, -1e-3, 0.0, 1e-4, -0.05])
+    assert float(jnp.sum(losses.reference_mask(zeros, q_noise))) == 4.0  # the paper's rule, margin 0
+    assert float(jnp.sum(losses.reference_mask(zeros, q_noise, 0.1, baseline_returns=zeros))) == 0.0
+    # Batched over agents: the baseline is per row of the trailing axis.
+    two = losses.reference_mask(jnp.stack([rtg, rtg]), jnp.stack([q, q]), 0.0, jnp.stack([rtg, rtg]))
+    np.testing.assert_array_equal(two, [[1.0, 1.0, 0.0, 0.0]] * 2)

@@ -36,8 +36,9 @@ class Algorithm(NamedTuple):
     name: str
     # (key, hparams) -> learner state pytree
     init: Callable[[jax.Array, Any], Any]
-    # (learner, obs_history [n_agents, h, obs_dim] of ONE env, key, hparams, explore: static bool)
-    #   -> actions [n_agents, act_dim] in [-1, 1]
+    # (learner, obs_history [n_agents, h, obs_dim] of ONE env, global_state [state_dim] of that env, key,
+    #  hparams, explore: static bool) -> actions [n_agents, act_dim] in [-1, 1]. Each agent acts on its own
+    #  history; the global state is there only for CPIG's critic-based choice among candidate actions.
     act: Callable[..., jax.Array]
     # (learner, Batch, key, hparams) -> (learner, metrics dict of scalars); one gradient update
     update: Callable[..., tuple[Any, dict[str, jax.Array]]]

@@ -16,8 +16,8 @@ from cpig_jax import intention, losses
 from cpig_jax.algos.base import Algorithm, adam
 from cpig_jax.buffer import Batch
 from cpig_jax.config import Config, HParams
-from cpig_jax.critics import make_twin_critic
-from cpig_jax.policies import PolicyModel, make_policy, tree_ema
+from cpig_jax.critics import TwinCritic, make_twin_critic
+from cpig_jax.policies import PolicyModel, make_policy, select_candidate, tree_ema
 from envs.core import MultiAgentEnv
 
 METRICS = (
@@ -55,13 +55,17 @@ def make_cpig(
     use_intention: bool = True,
     use_reference: bool = True,
     policy: PolicyModel | None = None,
+    critic: TwinCritic | None = None,
     name: str = "cpig",
 ) -> Algorithm:
+    """CPIG's learner; `policy` and `critic` replace the ones the config names (tests pass hand-made ones)."""
     n_agents, obs_dim, act_dim, h = env.n_agents, env.obs_dim, env.act_dim, config.history_len
     action_mask = jnp.asarray(env.action_mask)
     psi_dim = config.code_dim if use_intention else 0
     policy = policy or make_policy(config, act_dim)
-    critic = make_twin_critic(config.critic_hidden)
+    critic = critic or make_twin_critic(config.critic_hidden)
+    # Action selection among candidates needs samples that differ: a deterministic policy takes one.
+    n_eval, n_train = (config.eval_candidates, config.train_candidates) if policy.stochastic else (1, 1)
     encoder = intention.HistoryEncoder(code_dim=config.code_dim, hidden=config.encoder_hidden)
     decoder = intention.StateDecoder(state_dim=env.state_dim, hidden=tuple(config.decoder_hidden))
     over_agents = lambda f, *axes: jax.vmap(f, in_axes=axes or 0)
@@ -102,18 +106,46 @@ def make_cpig(
         z_e = over_agents(encoder.apply)(learner.encoder, obs_history)
         return intention.nearest_code(z_e, learner.codebook)[1]
 
+    def guidance_masks(key: jax.Array, hp: HParams, shape: tuple[int, ...]) -> jax.Array:
+        """Intention mask M (SPEC 1.4): 1 with probability mask_keep_prob. Without an intention learner
+        (w/o-IG) there is nothing to mask, so M = 1 and the policy never sees a random bit."""
+        if not use_intention:
+            return jnp.ones(shape)
+        return jax.random.bernoulli(key, hp.mask_keep_prob, shape).astype(jnp.float32)
+
+    def select_joint_action(learner, obs, psi, mask, global_state, key, k: int) -> jax.Array:
+        """Every agent samples k actions; the k joint candidates are scored by min_i Q_target_i(s, u) and
+        one is chosen (`candidate_selection`, CPQL's action selection). -> [n_agents, act_dim]."""
+        sample_key, select_key = jax.random.split(key)
+        cand = over_agents(policy.sample)(
+            learner.actor,
+            jnp.broadcast_to(obs[:, None], (n_agents, k, obs_dim)),
+            jnp.broadcast_to(psi[:, None], (n_agents, k, psi.shape[-1])),
+            jnp.broadcast_to(mask[:, None], (n_agents, k)),
+            jax.random.split(sample_key, n_agents),
+        )
+        joint = jnp.swapaxes(cand * action_mask[:, None], 0, 1)  # [k, n_agents, A]
+        q = jnp.min(critic.apply(learner.critic_target, global_state, joint), axis=0)  # [k]
+        return select_candidate(joint, q, select_key, config.candidate_selection)
+
     def act(
-        learner: CPIGLearner, obs_history: jax.Array, key: jax.Array, hp: HParams, explore: bool
+        learner: CPIGLearner,
+        obs_history: jax.Array,
+        global_state: jax.Array,
+        key: jax.Array,
+        hp: HParams,
+        explore: bool,
     ) -> jax.Array:
         mask_key, sample_key, noise_key = jax.random.split(key, 3)
         psi = infer_psi(learner, obs_history)
         obs = obs_history[:, -1]
-        if explore:
-            mask = jax.random.bernoulli(mask_key, hp.mask_keep_prob, (n_agents,)).astype(jnp.float32)
+        mask = guidance_masks(mask_key, hp, (n_agents,)) if explore else jnp.ones((n_agents,))
+        k = n_train if explore else n_eval
+        if k > 1:
+            actions = select_joint_action(learner, obs, psi, mask, global_state, sample_key, k)
         else:
-            mask = jnp.ones((n_agents,))
-        keys = jax.random.split(sample_key, n_agents)
-        actions = over_agents(policy.sample)(learner.actor, obs, psi, mask, keys)
+            keys = jax.random.split(sample_key, n_agents)
+            actions = over_agents(policy.sample)(learner.actor, obs, psi, mask, keys)
         if explore:
             actions = actions + hp.exploration_noise * jax.random.normal(noise_key, actions.shape)
         return jnp.clip(actions, -1.0, 1.0) * action_mask
@@ -158,8 +190,14 @@ def make_cpig(
         own = jnp.eye(n_agents, dtype=bool)[:, None, :, None]
         return jnp.where(own, jnp.swapaxes(new_actions, 0, 1)[None], batch_actions[None])
 
-    def update_actors(learner: CPIGLearner, batch: Batch, psi, masks, key: jax.Array, hp: HParams):
-        """Eq. 6 + eq. 12 for every agent at once (each agent's loss touches only its own parameters)."""
+    def update_actors(
+        learner: CPIGLearner, batch: Batch, reference_returns, psi, masks, key: jax.Array, hp: HParams
+    ):
+        """Eq. 6 + eq. 12 for every agent at once (each agent's loss touches only its own parameters).
+
+        `reference_returns`: R of B+ membership (bootstrapped at time limits); the batch's own
+        returns_to_go are the empirical ones the batch baseline compares."""
+        baseline = batch.returns_to_go if config.reference_baseline else None
         sample_key, ref_key = jax.random.split(key)
         obs = jnp.swapaxes(batch.obs, 0, 1)  # [n_agents, B, obs_dim]
         own_actions = jnp.swapaxes(batch.actions, 0, 1)  # [n_agents, B, A]
@@ -168,9 +206,13 @@ def make_cpig(
         def loss_fn(actor):
             new = over_agents(policy.sample)(actor, obs, psi, masks, sample_keys) * action_mask[:, None]
             q_new = critic.apply(learner.critic, batch.global_state[None], joint_with(batch.actions, new))[0]
-            pi_loss = jax.vmap(losses.policy_loss, in_axes=(0, None))(q_new, config.q_normalize)  # [n_agents]
+            pi_loss = jax.vmap(losses.policy_loss, in_axes=(0, None, None))(
+                q_new, config.q_normalize, config.q_norm_floor
+            )  # [n_agents]
             if use_reference:
-                ref_mask = losses.reference_mask(batch.returns_to_go[None], q_new)  # [n_agents, B]
+                ref_mask = losses.reference_mask(
+                    reference_returns[None], q_new, config.reference_margin, baseline[None]
+                )  # [n_agents, B]
                 per_sample = over_agents(policy.reference_loss)(
                     actor, learner.actor_ema, obs, own_actions, psi, masks, ref_keys
                 )
@@ -244,15 +286,13 @@ def make_cpig(
             metrics = {k: jnp.zeros(()) for k in ("vq_loss", "recon_loss", "perplexity", "code_usage")}
         histories = jnp.stack([batch.obs_history, batch.next_obs_history, batch.tail_obs_history])
         psi, psi_next, psi_tail = infer_psi(learner, jnp.moveaxis(histories, 2, 0)).swapaxes(0, 1)
-        batch_size = batch.reward.shape[0]
-        masks = jax.random.bernoulli(mask_key, hp.mask_keep_prob, (3, n_agents, batch_size)).astype(
-            jnp.float32
-        )
+        masks = guidance_masks(mask_key, hp, (3, n_agents, batch.reward.shape[0]))
+        reference_returns = batch.returns_to_go
         if use_reference:
-            batch = batch.replace(
-                returns_to_go=bootstrapped_returns(learner, batch, psi_tail, masks[2], tail_key, hp)
-            )
-        learner, actor_metrics = update_actors(learner, batch, psi, masks[0], actor_key, hp)
+            reference_returns = bootstrapped_returns(learner, batch, psi_tail, masks[2], tail_key, hp)
+        learner, actor_metrics = update_actors(
+            learner, batch, reference_returns, psi, masks[0], actor_key, hp
+        )
         learner, critic_metrics = update_critics(learner, batch, psi_next, masks[1], critic_key, hp)
         return learner, {**metrics, **actor_metrics, **critic_metrics}
 

@@ -144,8 +144,14 @@ def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
         )
 
     def act(
-        learner: HASACLearner, obs_history: jax.Array, key: jax.Array, hp: HParams, explore: bool
+        learner: HASACLearner,
+        obs_history: jax.Array,
+        global_state: jax.Array,
+        key: jax.Array,
+        hp: HParams,
+        explore: bool,
     ) -> jax.Array:
+        del global_state  # decentralised acting; no critic-based action selection
         obs = obs_history[:, -1]
         if explore:
             return sample_all(learner.actor, obs, key)[0]

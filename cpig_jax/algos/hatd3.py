@@ -95,8 +95,14 @@ def make_hatd3(config: Config, env: MultiAgentEnv) -> Algorithm:
         )
 
     def act(
-        learner: HATD3Learner, obs_history: jax.Array, key: jax.Array, hp: HParams, explore: bool
+        learner: HATD3Learner,
+        obs_history: jax.Array,
+        global_state: jax.Array,
+        key: jax.Array,
+        hp: HParams,
+        explore: bool,
     ) -> jax.Array:
+        del global_state  # decentralised acting; no critic-based action selection
         actions = all_policies(learner.actor, obs_history[:, -1])
         if explore:  # HARL: Gaussian exploration noise (std 0.1) on the deterministic action
             actions = actions + hp.exploration_noise * jax.random.normal(key, actions.shape)

@@ -194,8 +194,14 @@ def make_mappo(config: Config, env: MultiAgentEnv) -> Algorithm:
         )
 
     def act(
-        learner: MAPPOLearner, obs_history: jax.Array, key: jax.Array, hp: HParams, explore: bool
+        learner: MAPPOLearner,
+        obs_history: jax.Array,
+        global_state: jax.Array,
+        key: jax.Array,
+        hp: HParams,
+        explore: bool,
     ) -> jax.Array:
+        del global_state  # decentralised acting; no critic-based action selection
         mean, std = policies(learner.actor, obs_history[:, -1])
         if explore:  # unclipped sample: its log-prob is exact; the env clips to [-1, 1]
             return (mean + std * jax.random.normal(key, mean.shape)) * action_mask
