@@ -274,7 +274,9 @@ def resolve(flags: dict[str, Any], sets: list[str], sweeps: list[str], config_fi
     if env is None:
         raise ConfigError("--env: required (or env in --config / --set); see --help for the registered envs")
     reward = overrides.get("reward", (None, "dense"))[1]
-    base = paper_config(coerce(env, str, "env"), coerce(reward, str, "reward"))
+    algo = coerce(overrides.get("algo", (None, Config.algo))[1], str, "algo")
+    # The algorithm's own settings (ALGO_DEFAULTS, MAPPO_DEFAULTS) sit under the user's overrides.
+    base = paper_config(coerce(env, str, "env"), coerce(reward, str, "reward"), algo=algo)
     types_ = field_types()
     changes = {key: coerce(raw, types_[key], key) for key, (_, raw) in overrides.items()}
     config = round_total_steps(base.replace(**changes))

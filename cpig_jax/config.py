@@ -84,7 +84,7 @@ class Config:
     tau: float = 0.005  # polyak rate of the critic targets
     policy_ema_decay: float = 0.995  # decay of f_theta_ema (reference target and TD target actions)
     eta: float = 1.0  # weight of the policy (Q) loss
-    alpha: float = 0.05  # weight of the self-reference loss
+    alpha: float = 1.0  # weight of the self-reference loss (choice: CPQL alpha 1 with a normalised Q term)
     beta: float = 0.2  # commitment weight
     vq_decay: float = 0.99  # EMA decay of the codebook (mu = 1 - decay)
     mask_keep_prob: float = 0.8  # P(M = 1) during training (choice; see SPEC 1.4)

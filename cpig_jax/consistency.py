@@ -144,16 +144,21 @@ def consistency_fn(
     guide_mask: jax.Array,
     tau: jax.Array,
     schedule: ConsistencySchedule,
+    clip: bool = True,
 ) -> jax.Array:
     """Consistency function f_theta(o, u^tau, psi, tau) of eq. 4, clipped to the action box [-1, 1].
 
     f = clip(c_skip(tau) u + c_out(tau) F_theta(o, c_in(tau) u, psi, mask, tau), -1, 1). tau may be a
     scalar or have the batch shape obs.shape[:-1]. At tau = eps, f(u) = clip(u) whatever the params.
+    `clip=False` returns the value before the clip: the reference losses regress that one, because the
+    clip has zero gradient outside the box, so an output the Q term pushed past +-1 could never be pulled
+    back toward a reference action inside it.
     """
     tau = jnp.broadcast_to(jnp.asarray(tau, u.dtype), obs.shape[:-1])
     c_skip, c_out, c_in = scalings(tau, schedule.sigma_data, schedule.eps)
     net_out = net.apply({"params": params}, obs, c_in[..., None] * u, psi, guide_mask, tau)
-    return jnp.clip(c_skip[..., None] * u + c_out[..., None] * net_out, -1.0, 1.0)
+    out = c_skip[..., None] * u + c_out[..., None] * net_out
+    return jnp.clip(out, -1.0, 1.0) if clip else out
 
 
 def sampling_taus(schedule: ConsistencySchedule, n_steps: int) -> tuple[float, ...]:
@@ -225,8 +230,9 @@ def reference_loss(
     n ~ U{1..M-1} and z ~ N(0, I) per sample; online = f_params(o, u + k_{n+1} z, k_{n+1}),
     target = stop_gradient(f_ema(o, u + k_n z, k_n)); loss = lambda(k_n) * mean over action dims of
     (online - target)^2. The MEAN over action dims (CPQL's mean_flat) keeps the scale of alpha independent
-    of the action size; the paper's ||.||^2 is act_dim times larger. The trainer applies the reference
-    mask (B+ membership) and averages over samples.
+    of the action size; the paper's ||.||^2 is act_dim times larger. The online output is taken before the
+    action clip (see `consistency_fn`). The trainer applies the reference mask (B+ membership) and averages
+    over samples.
     """
     if weighting not in WEIGHTINGS:
         raise ValueError(f"weighting={weighting!r} is not supported; allowed: {WEIGHTINGS}")
@@ -238,7 +244,15 @@ def reference_loss(
     tau_target, tau_online = boundaries[lower], boundaries[lower + 1]
     noise = jax.random.normal(noise_key, actions.shape, actions.dtype)
     online = consistency_fn(
-        net, params, obs, actions + tau_online[..., None] * noise, psi, guide_mask, tau_online, schedule
+        net,
+        params,
+        obs,
+        actions + tau_online[..., None] * noise,
+        psi,
+        guide_mask,
+        tau_online,
+        schedule,
+        clip=False,
     )
     target = consistency_fn(
         net, ema_params, obs, actions + tau_target[..., None] * noise, psi, guide_mask, tau_target, schedule
@@ -265,8 +279,8 @@ def reconstruction_reference_loss(
     (f_params(o, u + k_n z, k_n) - u)^2, u the reference action. Unlike the consistency form, every
     level k_2..k_M = T is pulled onto the reference action directly, so the one-step action f(o, u^T, T)
     that the agents execute moves toward it (tests/test_consistency.py measures both forms). k_1 = eps is
-    left out: there f is the identity and the loss is 0 whatever the params. Same mean over action dims
-    and same lambda as `reference_loss`; the trainer applies the B+ mask.
+    left out: there f is the identity and the loss is 0 whatever the params. Same mean over action dims,
+    same lambda and the same unclipped online output as `reference_loss`; the trainer applies the B+ mask.
     """
     if weighting not in WEIGHTINGS:
         raise ValueError(f"weighting={weighting!r} is not supported; allowed: {WEIGHTINGS}")
@@ -274,8 +288,7 @@ def reconstruction_reference_loss(
     boundaries = karras_boundaries(schedule)
     tau = boundaries[jax.random.randint(index_key, obs.shape[:-1], 1, schedule.n_boundaries)]
     noise = jax.random.normal(noise_key, actions.shape, actions.dtype)
-    denoised = consistency_fn(
-        net, params, obs, actions + tau[..., None] * noise, psi, guide_mask, tau, schedule
-    )
+    noisy = actions + tau[..., None] * noise
+    denoised = consistency_fn(net, params, obs, noisy, psi, guide_mask, tau, schedule, clip=False)
     sq_err = jnp.mean((denoised - actions) ** 2, axis=-1)
     return reference_weighting(tau, weighting, schedule.sigma_data) * sq_err

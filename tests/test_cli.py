@@ -322,6 +322,20 @@ def test_precedence_config_file_then_flags_then_set(tmp_path):
     assert cli_config.spec_from_json(json.loads(json.dumps(cli_config.spec_to_json(spec)))) == spec
 
 
+def test_each_algorithm_gets_its_own_settings_under_the_users():
+    """The run command resolves the baselines' paper settings (ALGO_DEFAULTS / MAPPO_DEFAULTS), not CPIG's."""
+    hatd3 = cli_config.resolve({"env": "navigation", "algo": "hatd3"}, [], [], None).config
+    assert (hatd3.batch_size, hatd3.n_envs, hatd3.updates_per_step) == (1000, 20, 1)
+    mappo = cli_config.resolve({"env": "navigation", "algo": "mappo"}, [], [], None).config
+    assert (mappo.n_envs, mappo.mappo_rollout_length) == (40, 25)
+    cpig = cli_config.resolve({"env": "navigation"}, [], [], None).config
+    assert (cpig.batch_size, cpig.n_envs, cpig.updates_per_step) == (256, 10, 10)
+    user = cli_config.resolve(
+        {"env": "navigation", "algo": "hatd3", "n_envs": 4}, ["batch_size=64"], [], None
+    )
+    assert (user.config.n_envs, user.config.batch_size) == (4, 64)
+
+
 def test_columns_rows_and_summary():
     header = outputs.columns(
         ("actor_lr",), ["q_mean", "eval_return", "actor_loss", "env_steps", "eval_return_std"]

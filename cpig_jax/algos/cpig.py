@@ -197,7 +197,7 @@ def make_cpig(
 
         `reference_returns`: R of B+ membership (bootstrapped at time limits); the batch's own
         returns_to_go are the empirical ones the batch baseline compares."""
-        baseline = batch.returns_to_go if config.reference_baseline else None
+        baseline = batch.returns_to_go[None] if config.reference_baseline else None
         sample_key, ref_key = jax.random.split(key)
         obs = jnp.swapaxes(batch.obs, 0, 1)  # [n_agents, B, obs_dim]
         own_actions = jnp.swapaxes(batch.actions, 0, 1)  # [n_agents, B, A]
@@ -211,7 +211,7 @@ def make_cpig(
             )  # [n_agents]
             if use_reference:
                 ref_mask = losses.reference_mask(
-                    reference_returns[None], q_new, config.reference_margin, baseline[None]
+                    reference_returns[None], q_new, config.reference_margin, baseline
                 )  # [n_agents, B]
                 per_sample = over_agents(policy.reference_loss)(
                     actor, learner.actor_ema, obs, own_actions, psi, masks, ref_keys
