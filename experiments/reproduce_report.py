@@ -1,0 +1,419 @@
+"""The reproduction report: tables and figures from the committed cell directories alone, and RESULTS.md.
+
+Reads only `<out>/<table>/<task>-<reward>-<algo>/metrics.csv` (the source of truth of every cell), so
+`python experiments/reproduce.py <table> --report-only` rebuilds everything on a CPU from the committed
+results. Numbers to compare against are SPEC section 5's. The markdown is deterministic (no dates), so the
+generated sections of the repository's RESULTS.md can be checked against a fresh rebuild in a test.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+from cpig_jax import outputs
+
+# SPEC section 5, Table I (sparse rewards, 5 seeds): task -> algo -> final return.
+TABLE1 = {
+    "navigation": {"cpig": 19.3, "hatd3": 8.9, "hasac": 10.4, "mappo": 4.2},
+    "reference": {"cpig": 18.1, "hatd3": 10.4, "hasac": 10.2, "mappo": 3.3},
+    "reacher4_2x1": {"cpig": 50.0, "hatd3": 36.8, "hasac": 38.9, "mappo": 24.4},
+    "halfcheetah_2x3": {"cpig": 965.0, "hatd3": 805.0, "hasac": 801.2, "mappo": 703.7},
+    "hopper_3x1": {"cpig": -4.8, "hatd3": -33.6, "hasac": -16.9, "mappo": -27.9},
+    "halfcheetah_6x1": {"cpig": 704.3, "hatd3": 501.6, "hasac": 622.0, "mappo": 533.6},
+}
+TABLE1_ALGOS = ("cpig", "hatd3", "hasac", "mappo")
+# The paper's claim (abstract / Table I text): CPIG's average over the six sparse tasks, 291.9, is about
+# 20% above the best baseline's (HASAC, 244.3). Checked against TABLE1 in `paper_average_check`.
+PAPER_AVERAGE_CLAIM = {"cpig": 291.9, "hasac": 244.3, "gap": 0.20}
+ABLATION_ALGOS = ("cpig", "cpig_wo_cp", "cpig_wo_ig", "cpig_wo_sr", "cpig_mask_sweep")
+# SPEC section 5: CPIG covers 83% of the four targets during exploration vs 62% for HASAC.
+REACHER_COVERAGE = {"cpig": 0.83, "hasac": 0.62}
+# MPE team reward is the MEAN over agents here (SPEC 3); a sum-over-agents convention multiplies by these.
+MPE_AGENTS = {"navigation": 3, "reference": 2}
+TITLES = {
+    "table1": "Table I (sparse rewards): final evaluation return",
+    "ablation": "Ablation (sparse rewards): final evaluation return",
+    "reacher": "Reacher4: coverage of the four targets during exploration",
+}
+NOT_RUN = "not run"
+
+
+@dataclasses.dataclass(frozen=True)
+class Stat:
+    """Mean and std over seeds of one metric at a cell's (or sweep point's) last evaluation."""
+
+    mean: float
+    std: float
+    step: int
+    n_seeds: int
+
+
+def cell_name(task: str, reward: str, algo: str) -> str:
+    return f"{task}-{reward}-{algo}"
+
+
+def read_cell(cell_dir: Path) -> list[dict] | None:
+    path = cell_dir / "metrics.csv"
+    if not path.exists():
+        return None
+    _, rows = outputs.read_rows(path)
+    return rows or None
+
+
+def sweep_keys_of(rows: list[dict]) -> tuple[str, ...]:
+    """The swept columns of a metrics.csv: those between `seed` and `wall_time`."""
+    keys = list(rows[0])
+    return tuple(keys[keys.index("seed") + 1 : keys.index("wall_time")])
+
+
+def methods_of(algo: str, rows: list[dict]) -> dict[str, list[dict]]:
+    """Method label -> its rows: the algo itself, or one label per sweep point (`algo[key=value]`)."""
+    keys = sweep_keys_of(rows)
+    if not keys:
+        return {algo: rows}
+    return {
+        f"{algo}[{outputs.point_label(keys, point)}]": group
+        for point, group in outputs.group_by_point(rows, keys).items()
+    }
+
+
+def last_stat(rows: list[dict], column: str) -> Stat | None:
+    """Mean/std over seeds of each seed's value of `column` at the last evaluation step.
+
+    train_* columns are NaN in a chunk where no training episode ended; such seeds are left out (nanmean).
+    """
+    if not rows or column not in rows[0]:
+        return None
+    last = max(r["step"] for r in rows)
+    values = np.array([r[column] for r in rows if r["step"] == last], float)
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return Stat(math.nan, math.nan, int(last), int(values.size))
+    return Stat(float(np.mean(finite)), float(np.std(finite)), int(last), int(values.size))
+
+
+def curve(rows: list[dict], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, mean over seeds, std over seeds) of `column`, NaNs left out per step."""
+    steps = np.array(sorted({r["step"] for r in rows}))
+    by_step: dict[int, list[float]] = {}
+    for r in rows:
+        by_step.setdefault(r["step"], []).append(r[column])
+    means, stds = [], []
+    for s in steps:
+        values = np.array(by_step[s], float)
+        values = values[np.isfinite(values)]
+        means.append(np.mean(values) if values.size else math.nan)
+        stds.append(np.std(values) if values.size else math.nan)
+    return steps, np.array(means), np.array(stds)
+
+
+def ranking(scores: dict[str, float]) -> list[str]:
+    """Methods best first; ties keep the given order. Non-finite scores are left out."""
+    finite = [m for m in scores if np.isfinite(scores[m])]
+    return sorted(finite, key=lambda m: -scores[m])
+
+
+def relative_gap(value: float, reference: float) -> float:
+    """(value - reference) / |reference|: how far CPIG is above the best baseline, as a fraction."""
+    if not (np.isfinite(value) and np.isfinite(reference)) or reference == 0:
+        return math.nan
+    return (value - reference) / abs(reference)
+
+
+def best_other(scores: dict[str, float], method: str) -> tuple[str, float] | None:
+    others = {m: v for m, v in scores.items() if m != method and np.isfinite(v)}
+    if not others:
+        return None
+    name = max(others, key=lambda m: others[m])
+    return name, others[name]
+
+
+def gap_of_averages(
+    table: dict[str, dict[str, float]], method: str = "cpig"
+) -> tuple[float, str, float, float]:
+    """The paper's arithmetic: mean over tasks of `method` vs the baseline with the best mean over tasks.
+
+    Returns (method's average, best baseline, its average, relative gap). Only methods present on every task.
+    """
+    tasks = list(table)
+    algos = [a for a in table[tasks[0]] if all(a in table[t] for t in tasks)]
+    averages = {a: float(np.mean([table[t][a] for t in tasks])) for a in algos}
+    name, value = best_other(averages, method)
+    return averages[method], name, value, relative_gap(averages[method], value)
+
+
+def mean_of_gaps(table: dict[str, dict[str, float]], method: str = "cpig") -> float:
+    """Average over tasks of the per-task gap of `method` over that task's best baseline."""
+    gaps = []
+    for scores in table.values():
+        other = best_other(scores, method)
+        if method in scores and other is not None:
+            gaps.append(relative_gap(scores[method], other[1]))
+    return float(np.mean(gaps)) if gaps else math.nan
+
+
+def fmt(x: float, digits: int = 2) -> str:
+    return "nan" if not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def pct(x: float) -> str:
+    return "n/a" if not np.isfinite(x) else f"{x:+.1%}"
+
+
+def stat_text(stat: Stat | None, scale: float = 1.0) -> str:
+    if stat is None:
+        return NOT_RUN
+    return f"{fmt(stat.mean * scale)} +- {fmt(stat.std * scale)}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Where a report reads cells and writes figures, and how its markdown links to them."""
+
+    out: Path  # results root, e.g. experiments/results/reproduce
+    table: str
+    reward: str = "sparse"
+    label: str = ""  # "CPU-scale" for the CPU fallback protocol: prefixed to every title
+    link_root: str = ""  # prefix of figure links (the .md sits in `out`; RESULTS.md at the repo root)
+
+    def cell_dir(self, task: str, algo: str) -> Path:
+        return self.out / self.table / cell_name(task, self.reward, algo)
+
+    def figure(self, name: str) -> tuple[Path, str]:
+        rel = f"{self.table}/{name}.png"
+        return self.out / rel, f"{self.link_root}{rel}"
+
+    def title(self, text: str) -> str:
+        return f"{self.label}: {text}" if self.label else text
+
+
+def collect(layout: Layout, cells: list[tuple[str, str]], column: str) -> dict[str, dict[str, tuple]]:
+    """task -> method -> (Stat of `column`, rows); methods of a cell that has not run map to None."""
+    found: dict[str, dict[str, tuple]] = {}
+    for task, algo in cells:
+        rows = read_cell(layout.cell_dir(task, algo))
+        methods = found.setdefault(task, {})
+        if rows is None:
+            methods[algo] = None
+            continue
+        for method, group in methods_of(algo, rows).items():
+            methods[method] = (last_stat(group, column), group)
+    return found
+
+
+def report(layout: Layout, cells: list[tuple[str, str]], write_figures: bool = True) -> str:
+    """The table's markdown (one section of RESULTS.md); figures written beside the cells."""
+    column = "train_coverage" if layout.table == "reacher" else "eval_return"
+    found = collect(layout, cells, column)
+    header = f"### {layout.title(TITLES[layout.table])}\n\n"
+    if all(v is None for methods in found.values() for v in methods.values()):
+        return header + f"No cell run yet ({len(cells)} cells: {NOT_RUN}).\n"
+    lines = [header.rstrip("\n"), "", note(layout.table), ""]
+    lines += result_rows(layout, found)
+    lines += ranking_rows(layout, found)
+    if layout.table != "reacher":
+        lines += gap_rows(layout, found)
+    lines += figure_rows(layout, found, write_figures)
+    return "\n".join(lines) + "\n"
+
+
+def note(table: str) -> str:
+    if table == "reacher":
+        return (
+            "Coverage = fraction of the four targets touched in a training (exploration) episode, column "
+            "`train_coverage` of metrics.csv, averaged over the episodes that ended in each evaluation "
+            "period; the value shown is mean +- std over seeds at each cell's last evaluation. Paper: "
+            "CPIG 83%, HASAC 62% (SPEC 5)."
+        )
+    return (
+        "Final eval return = mean +- std over seeds of each seed's last evaluation (`eval_return` of "
+        "metrics.csv). This project's MPE team reward is the MEAN over agents (SPEC 3); a sum-over-agents "
+        "convention multiplies MPE returns by n_agents (3 for Navigation, 2 for Reference): column "
+        "`x n_agents`. Which convention the paper's numbers use is not stated; rankings and relative gaps "
+        "do not depend on it. Absolute returns need not match the paper's (the sparse thresholds are this "
+        "project's, SPEC 4); the ranking is what is checked."
+    )
+
+
+def paper_value(table: str, task: str, method: str) -> float | None:
+    if table == "reacher":
+        return REACHER_COVERAGE.get(method)
+    if table == "table1" or method == "cpig":
+        return TABLE1.get(task, {}).get(method)
+    return None
+
+
+def result_rows(layout: Layout, found: dict) -> list[str]:
+    mpe = any(task in MPE_AGENTS for task in found)
+    head = "| task | method | steps | seeds | ours |" + (" ours x n_agents |" if mpe else "") + " paper |"
+    lines = [head, "|---|---|---:|---:|---:|" + ("---:|" if mpe else "") + "---:|"]
+    for task, methods in found.items():
+        for method, got in methods.items():
+            paper = paper_value(layout.table, task, method.split("[")[0] if "[" in method else method)
+            paper_text = "-" if paper is None or "[" in method else f"{paper:g}"
+            stat = None if got is None else got[0]
+            steps = "-" if stat is None else f"{stat.step:,}"
+            seeds = "-" if stat is None else str(stat.n_seeds)
+            row = f"| {task} | {method} | {steps} | {seeds} | {stat_text(stat)} |"
+            if mpe:
+                n = MPE_AGENTS.get(task)
+                row += f" {stat_text(stat, n) if n and stat else '-'} |"
+            lines.append(row + f" {paper_text} |")
+    return lines
+
+
+def scores_of(found_task: dict) -> dict[str, float]:
+    return {m: got[0].mean for m, got in found_task.items() if got is not None and got[0] is not None}
+
+
+def ranking_rows(layout: Layout, found: dict) -> list[str]:
+    lines = ["", "| task | our ranking | paper's ranking | best method agrees | full order agrees |"]
+    lines.append("|---|---|---|---|---|")
+    for task, methods in found.items():
+        ours = ranking(scores_of(methods))
+        if layout.table == "ablation":
+            # SPEC 5 gives no ablation numbers; the paper's claim is only that CPIG beats every variant.
+            best = "-" if not ours else ("yes" if ours[0] == "cpig" else f"no (ours: {ours[0]})")
+            lines.append(f"| {task} | {' > '.join(ours) or '-'} | cpig first | {best} | - |")
+            continue
+        paper_scores = REACHER_COVERAGE if layout.table == "reacher" else TABLE1[task]
+        common = [m for m in ours if m in paper_scores]
+        theirs = ranking({m: paper_scores[m] for m in common})
+        if len(common) < 2:
+            lines.append(f"| {task} | {' > '.join(ours) or '-'} | - | - | - |")
+            continue
+        best = "yes" if common[0] == theirs[0] else f"no (paper: {theirs[0]})"
+        order = "yes" if common == theirs else "no"
+        missing = len(paper_scores) - len(common)
+        if missing:
+            order += f" ({len(common)} of {len(paper_scores)} methods run)"
+        lines.append(f"| {task} | {' > '.join(common)} | {' > '.join(theirs)} | {best} | {order} |")
+    return lines
+
+
+def gap_rows(layout: Layout, found: dict) -> list[str]:
+    """CPIG's relative gap over the best other method, per task, ours and the paper's, and the averages."""
+    what = "baseline" if layout.table == "table1" else "ablation variant"
+    lines = [
+        "",
+        f"CPIG over the best {what}, gap = (CPIG - best) / |best|:",
+        "",
+        "| task | CPIG | best other (ours) | gap (ours) | paper: CPIG | paper: best baseline | gap (paper) |",
+        "|---|---:|---|---:|---:|---|---:|",
+    ]
+    ours_table, paper_table = {}, {}
+    for task, methods in found.items():
+        scores = scores_of(methods)
+        other = best_other(scores, "cpig")
+        paper = TABLE1.get(task, {})
+        paper_other = best_other(paper, "cpig")
+        p_text = f"{paper['cpig']:g} | {paper_other[0]} {paper_other[1]:g} | "
+        p_text += pct(relative_gap(paper["cpig"], paper_other[1]))
+        if "cpig" not in scores or other is None:
+            lines.append(f"| {task} | - | - | - | {p_text} |")
+            continue
+        gap = relative_gap(scores["cpig"], other[1])
+        lines.append(
+            f"| {task} | {fmt(scores['cpig'])} | {other[0]} {fmt(other[1])} | {pct(gap)} | {p_text} |"
+        )
+        ours_table[task], paper_table[task] = scores, paper
+    if ours_table:
+        lines.append(
+            f"| average of the per-task gaps ({len(ours_table)} tasks) | | | {pct(mean_of_gaps(ours_table))} "
+            f"| | | {pct(mean_of_gaps(paper_table))} |"
+        )
+    if layout.table == "table1":
+        complete = {t: s for t, s in ours_table.items() if all(a in s for a in TABLE1_ALGOS)}
+        if complete:
+            c, name, b, gap = gap_of_averages(complete)
+            pc, pname, pb, pgap = gap_of_averages({t: TABLE1[t] for t in complete})
+            lines.append(
+                f"| averages over the {len(complete)} tasks with all four methods | {fmt(c)} "
+                f"| {name} {fmt(b)} | {pct(gap)} | {fmt(pc, 1)} | {pname} {fmt(pb, 1)} | {pct(pgap)} |"
+            )
+        lines += ["", paper_average_check()]
+    return lines
+
+
+def paper_average_check() -> str:
+    """The paper's own Table I arithmetic, recomputed from SPEC 5's numbers."""
+    c, name, b, gap = gap_of_averages(TABLE1)
+    claim = PAPER_AVERAGE_CLAIM
+    return (
+        "The paper's claim, recomputed from SPEC 5's Table I: the averages over the six sparse tasks are "
+        f"CPIG {c:.2f} (paper: {claim['cpig']}) and {name.upper()} {b:.2f} (paper: {claim['hasac']}), a gap "
+        f"of {gap:+.1%} (paper: about {claim['gap']:.0%}); the gap of averages is dominated by the two "
+        f"HalfCheetah tasks' large returns. The average of the per-task gaps is {mean_of_gaps(TABLE1):+.1%}."
+    )
+
+
+def figure_rows(layout: Layout, found: dict, write: bool) -> list[str]:
+    column = "train_coverage" if layout.table == "reacher" else "eval_return"
+    lines = [""]
+    for task, methods in found.items():
+        ran = {m: got[1] for m, got in methods.items() if got is not None}
+        if not ran:
+            continue
+        name = f"{task}-{layout.reward}"
+        path, link = layout.figure(name)
+        if write:
+            plot_methods(ran, "eval_return", path, layout.title(f"{task} ({layout.reward}): eval return"))
+        lines.append(f"![{name}]({link})")
+        if column == "train_coverage":
+            path, link = layout.figure(f"{name}-coverage")
+            if write:
+                title = layout.title(f"{task} ({layout.reward}): coverage of the training episodes")
+                plot_methods(ran, column, path, title)
+            lines.append(f"![{name}-coverage]({link})")
+    return lines
+
+
+def plot_methods(by_method: dict[str, list[dict]], column: str, path: Path, title: str) -> None:
+    """One line per method: mean over seeds of `column`, +- std band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for method, rows in by_method.items():
+        steps, means, stds = curve(rows, column)
+        n_seeds = len({r["seed"] for r in rows})
+        (line,) = ax.plot(steps, means, label=f"{method} ({n_seeds} seeds)")
+        ax.fill_between(steps, means - stds, means + stds, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("env steps (per seed)")
+    ax.set_ylabel(column.replace("_", " ") + " (mean +- std over seeds)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def section_name(table: str, scale: str) -> str:
+    return table if scale == "paper" else f"{table}-{scale}"
+
+
+_MARKERS = "<!-- BEGIN GENERATED {name} -->\n", "<!-- END GENERATED {name} -->"
+
+
+def replace_section(text: str, name: str, body: str) -> str:
+    """Replace what lies between the markers of section `name`, keeping everything else as it is."""
+    begin, end = (m.format(name=name) for m in _MARKERS)
+    pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.DOTALL)
+    if not pattern.search(text):
+        raise ValueError(f"no generated section {name!r} (markers {begin.strip()} ... {end}) in the text")
+    return pattern.sub(lambda _: begin + body.rstrip("\n") + "\n" + end, text, count=1)
+
+
+def read_section(text: str, name: str) -> str | None:
+    begin, end = (m.format(name=name) for m in _MARKERS)
+    match = re.search(re.escape(begin) + r"(.*?)" + re.escape(end), text, re.DOTALL)
+    return None if match is None else match.group(1)
