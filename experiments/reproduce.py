@@ -1,71 +1,135 @@
 """Reproduce the paper's comparisons with one command each, resumably, and check them against SPEC section 5.
 
     python experiments/reproduce.py table1     # sparse rewards, CPIG vs HATD3 / HASAC / MAPPO, 5 seeds
-    python experiments/reproduce.py ablation   # CPIG vs CPIG-w/o-CP / -w/o-IG / -w/o-SR (sparse)
+    python experiments/reproduce.py ablation   # CPIG vs -w/o-CP / -w/o-IG / -w/o-SR, mask-probability sweep
     python experiments/reproduce.py reacher    # Reacher4 target coverage during exploration, CPIG vs HASAC
     python experiments/reproduce.py table2     # timings: runs experiments/bench_time.py section 1
+    python experiments/reproduce.py table1 --report-only   # tables and figures from the committed results
 
-Each (env, algo) cell is one `python -m cpig_jax.run` (all seeds vmapped in one program) writing to
-`--out/<table>/<env>-<algo>/`. Running the same command again skips finished cells and resumes unfinished
-ones from their last checkpoint, so a reproduction can be spread over several sessions or machines. When all
-cells are done (or with --report-only, whatever is done), one markdown table is printed and written to
-`--out/<table>.md`: the final evaluation return (mean +- std over seeds) of each cell next to the paper's
-number, and per env whether the ordering of the methods agrees with the paper's. Absolute returns need not
-match (this project's sparse thresholds are its own, SPEC section 4); the ordering is what is checked.
+Each cell (one task x reward x algorithm, all seeds vmapped in one `python -m cpig_jax.run`) lives in
+`<out>/<table>/<task>-<reward>-<algo>/`, with `<out>` = experiments/results/reproduce (--scale paper) or
+experiments/results/reproduce_cpu (--scale cpu). Up to --parallel cells run side by side as subprocesses,
+each logging to `<cell>/log.txt`. A finished cell keeps only its small outputs (metrics.csv, summary.json,
+config.json, curve.png, log.txt and cell.json: command, device, date, wall time, scale); its checkpoints are
+deleted. An unfinished cell (stopped by --budget-s or a signal) keeps its checkpoints (ignored by git) and
+is resumed by running the same command again; finished cells are skipped.
 
-Steps default to the paper's (MPE 2M, MuJoCo 5M env steps per seed); --steps overrides them for a shorter
-check, and --set / --smoke pass settings through to every cell.
+When the cells are done (or with --report-only), the table's markdown (experiments/reproduce_report.py) is
+printed, written to `<out>/<table>.md` with one figure per task in `<out>/<table>/`, and, for the default
+--out, put between the table's marker comments in the repository's RESULTS.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import datetime
 import json
+import os
+import shutil
+import signal
+import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
-import numpy as np
+if __package__ in (None, ""):  # `python experiments/reproduce.py`: make the repository importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cpig_jax import run as run_cli
+from experiments import reproduce_report as rr  # noqa: E402
 
-# SPEC section 5, Table I (sparse rewards, 5 seeds): algo -> final return.
-TABLE1 = {
-    "navigation": {"cpig": 19.3, "hatd3": 8.9, "hasac": 10.4, "mappo": 4.2},
-    "reference": {"cpig": 18.1, "hatd3": 10.4, "hasac": 10.2, "mappo": 3.3},
-    "reacher4_2x1": {"cpig": 50.0, "hatd3": 36.8, "hasac": 38.9, "mappo": 24.4},
-    "halfcheetah_2x3": {"cpig": 965.0, "hatd3": 805.0, "hasac": 801.2, "mappo": 703.7},
-    "hopper_3x1": {"cpig": -4.8, "hatd3": -33.6, "hasac": -16.9, "mappo": -27.9},
-    "halfcheetah_6x1": {"cpig": 704.3, "hatd3": 501.6, "hasac": 622.0, "mappo": 533.6},
+REPO = Path(__file__).resolve().parents[1]
+RESULTS_MD = REPO / "RESULTS.md"
+TABLE1 = rr.TABLE1
+TABLES = ("table1", "ablation", "reacher")
+MPE_TASKS = ("navigation", "reference")
+SMALL_FILES = ("metrics.csv", "summary.json", "config.json", "curve.png", "log.txt", "cell.json")
+# Cells that are not one algo with its defaults: label -> (algo, extra run flags).
+VARIANTS = {"cpig_mask_sweep": ("cpig", ["--sweep", "mask_keep_prob=0.2,0.8"])}
+DEFAULT_CELL_S = 60.0  # with --budget-s: a cell's expected time until one has finished (startup + compile)
+DEFAULT_GRACE_S = 60.0  # with --budget-s: running cells get SIGTERM this long before the budget ends
+# Tiny networks and loop for the CPU tests (as tests/test_cli.py's TINY).
+SMOKE_SET = {
+    "warmup_steps": "100",
+    "batch_size": "16",
+    "buffer_size": "2000",
+    "actor_hidden": "16",
+    "actor_layers": "2",
+    "critic_hidden": "16,16",
+    "code_dim": "4",
+    "encoder_hidden": "8",
+    "decoder_hidden": "8",
+    "harl_hidden": "16,16",
+    "mappo_hidden": "16,16",
+    "updates_per_step": "1",
+    "history_len": "2",
 }
-PAPER_STEPS = {"navigation": 2_000_000, "reference": 2_000_000}  # MPE; MuJoCo tasks: 5M
-MUJOCO_STEPS = 5_000_000
-ABLATION_ALGOS = ("cpig", "cpig_wo_cp", "cpig_wo_ig", "cpig_wo_sr")
-# SPEC section 5: CPIG covers 83% of the four targets during exploration vs 62% for HASAC.
-REACHER_COVERAGE = {"cpig": 0.83, "hasac": 0.62}
-# Tiny networks and loop for the CPU test (as tests/test_cli.py's TINY).
-SMOKE_SET = [
-    "warmup_steps=100",
-    "batch_size=16",
-    "buffer_size=2000",
-    "actor_hidden=16",
-    "actor_layers=2",
-    "critic_hidden=16,16",
-    "code_dim=4",
-    "encoder_hidden=8",
-    "decoder_hidden=8",
-    "updates_per_step=1",
-    "history_len=2",
-]
-SMOKE_FLAGS = ["--eval-every", "100", "--n-envs", "2", "--eval-episodes", "2"]
+SMOKE_FLAGS = {"--eval-every": "100", "--n-envs": "2", "--eval-episodes": "2"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Scale:
+    """A protocol: the paper's, or the CPU-scale fallback (small networks, the same update-to-data ratio)."""
+
+    name: str
+    out: Path  # default results root
+    seeds: int
+    label: str  # prefixed to every title ("" for the paper's protocol)
+
+    def steps(self, task: str) -> int:
+        if self.name == "cpu":
+            return CPU_STEPS
+        return 2_000_000 if task in MPE_TASKS else 5_000_000
+
+    def settings(self, task: str, algo: str) -> tuple[dict[str, str], dict[str, str]]:
+        """(flags, --set items) this protocol gives a cell, on top of the paper's config for its env."""
+        if self.name == "paper":
+            return {}, {}
+        sets = dict(CPU_SET)
+        flags = {} if task in MPE_TASKS else dict(CPU_MUJOCO_EVAL)
+        if algo != "mappo":  # off-policy: the same env steps per gradient update for every method
+            flags["--n-envs"] = str(CPU_N_ENVS)
+            sets.update(CPU_OFF_POLICY_SET)
+        return flags, sets
+
+
+# CPU-scale protocol: 64-wide networks for every method; every off-policy method makes CPU_UPDATES gradient
+# updates per iteration of CPU_N_ENVS env steps (one update per 5 env steps), batch 256, 100k-step buffer;
+# MAPPO keeps its own rollout settings (on-policy). MPE keeps the paper's evaluation (every 1000 steps, 20
+# episodes); MuJoCo evaluates every 5000 steps with 20 episodes (the paper's 10000 x 40 gives 10 points).
+CPU_STEPS = 100_000
+CPU_N_ENVS = 10
+CPU_UPDATES = 2
+CPU_SET = {
+    "actor_hidden": "64",
+    "critic_hidden": "64,64,64",
+    "encoder_hidden": "64",
+    "decoder_hidden": "64,64",
+    "harl_hidden": "64,64",
+    "mappo_hidden": "64,64",
+}
+CPU_OFF_POLICY_SET = {
+    "updates_per_step": str(CPU_UPDATES),
+    "batch_size": "256",
+    "buffer_size": str(CPU_STEPS),
+    "warmup_steps": "5000",
+}
+CPU_MUJOCO_EVAL = {"--eval-every": "5000", "--eval-episodes": "20"}
+SCALES = {
+    "paper": Scale("paper", REPO / "experiments/results/reproduce", seeds=5, label=""),
+    "cpu": Scale("cpu", REPO / "experiments/results/reproduce_cpu", seeds=3, label="CPU-scale"),
+}
 
 
 def cells(table: str, envs: list[str] | None, algos: list[str] | None) -> list[tuple[str, str]]:
+    """(task, cell algo label) of a table, in the table's order."""
     if table == "table1":
-        env_list, algo_list = envs or list(TABLE1), algos or ["cpig", "hatd3", "hasac", "mappo"]
+        env_list, algo_list = envs or list(TABLE1), algos or list(rr.TABLE1_ALGOS)
     elif table == "ablation":
-        env_list, algo_list = envs or list(TABLE1), algos or list(ABLATION_ALGOS)
+        env_list, algo_list = envs or list(TABLE1), algos or list(rr.ABLATION_ALGOS)
     elif table == "reacher":
-        env_list, algo_list = envs or ["reacher4_2x1"], algos or list(REACHER_COVERAGE)
+        env_list, algo_list = envs or ["reacher4_2x1"], algos or list(rr.REACHER_COVERAGE)
     else:
         raise ValueError(table)
     unknown = sorted(set(env_list) - set(TABLE1))
@@ -74,138 +138,415 @@ def cells(table: str, envs: list[str] | None, algos: list[str] | None) -> list[t
     return [(e, a) for e in env_list for a in algo_list]
 
 
-def cell_steps(env: str, steps: int | None) -> int:
-    return steps if steps is not None else PAPER_STEPS.get(env, MUJOCO_STEPS)
+@dataclasses.dataclass
+class Cell:
+    table: str
+    task: str
+    algo: str  # the cell's label: an algo or a VARIANTS key
+    reward: str
+    steps: int
+    dir: Path
+    action: str = ""  # skip | resume | fresh | stale | budget
+    argv: list[str] = dataclasses.field(default_factory=list)
+    status: str = "pending"
+    wall_s: float = 0.0
+
+    @property
+    def name(self) -> str:
+        return self.dir.name
 
 
 def read_summary(cell_dir: Path) -> dict | None:
     path = cell_dir / "summary.json"
-    if not path.exists():
-        return None
-    return json.loads(path.read_text())
+    return json.loads(path.read_text()) if path.exists() else None
 
 
-def cell_done(cell_dir: Path, steps: int) -> bool:
+def done_step(cell_dir: Path) -> int | None:
+    """The env step every sweep point of the cell reached, from its summary.json."""
     summary = read_summary(cell_dir)
     if not summary or not summary.get("points"):
-        return False
-    return min(p["final_step"] for p in summary["points"]) >= steps
+        return None
+    return min(p["final_step"] for p in summary["points"])
 
 
-def run_cell(cell_dir: Path, env: str, algo: str, steps: int, args) -> int:
-    if cell_done(cell_dir, steps):
-        print(f"[skip] {cell_dir.name}: done", flush=True)
-        return 0
-    if (cell_dir / "config.json").exists():
-        argv = ["--resume", str(cell_dir), "--steps", str(steps)]
-        print(f"[resume] {cell_dir.name} to {steps} steps", flush=True)
+def has_checkpoint(cell_dir: Path) -> bool:
+    ckpt = cell_dir / "checkpoints"
+    return ckpt.is_dir() and any(p.is_dir() and p.name.startswith("step_") for p in ckpt.iterdir())
+
+
+def fresh_argv(cell: Cell, scale: Scale, args: argparse.Namespace) -> list[str]:
+    algo, extra = VARIANTS.get(cell.algo, (cell.algo, []))
+    argv = ["--env", cell.task, "--reward", cell.reward, "--algo", algo, "--seeds", str(args.seeds)]
+    argv += ["--steps", str(cell.steps), "--out", str(cell.dir)]
+    flags, sets = scale.settings(cell.task, algo)
+    if args.smoke:
+        flags, sets = {**flags, **SMOKE_FLAGS}, {**sets, **SMOKE_SET}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        sets[key.strip()] = value.strip()
+    for flag, value in flags.items():
+        argv += [flag, value]
+    for key, value in sets.items():
+        argv += ["--set", f"{key}={value}"]
+    return argv + extra
+
+
+def plan_cell(cell: Cell, scale: Scale, args: argparse.Namespace) -> Cell:
+    """Decide what a cell needs: skip (done), resume (checkpoint), fresh, or stale (done, fewer steps)."""
+    reached = done_step(cell.dir)
+    if reached is not None and reached >= cell.steps:
+        cell.action, cell.status = "skip", "done"
+        if not args.keep_checkpoints:
+            shutil.rmtree(cell.dir / "checkpoints", ignore_errors=True)
+    elif (cell.dir / "config.json").exists() and has_checkpoint(cell.dir):
+        cell.action, cell.argv = "resume", ["--resume", str(cell.dir), "--steps", str(cell.steps)]
+    elif reached is not None:
+        cell.action = "stale"
+        cell.status = (
+            f"stale: finished at step {reached:,} < {cell.steps:,} and its checkpoint was removed; "
+            f"move {cell.dir} away to rerun it"
+        )
+    else:  # new, or stopped before its first checkpoint: start (again) from scratch
+        if cell.dir.exists():
+            shutil.rmtree(cell.dir)
+        cell.action, cell.argv = "fresh", fresh_argv(cell, scale, args)
+    return cell
+
+
+def probe_device() -> dict[str, str]:
+    """platform and device_kind of jax.devices()[0], as the cells see them (a subprocess: the parent never
+    holds accelerator memory)."""
+    code = "import jax; d = jax.devices()[0]; print(d.platform); print(d.device_kind)"
+    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+    try:
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300, check=True
+        ).stdout.split("\n")
+        return {"platform": out[0], "device_kind": out[1]}
+    except (subprocess.SubprocessError, IndexError) as err:
+        return {"platform": "unknown", "device_kind": f"probe failed ({err})"}
+
+
+def cell_env(parallel: int) -> dict[str, str]:
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
+    }
+    if parallel > 1:  # share one accelerator: no preallocation, at most 1/K of its memory each
+        env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+        env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{int(1000 / parallel) / 1000:.3f}")
+    return env
+
+
+class Running:
+    """One cell's subprocess; its merged stdout/stderr go to <cell>/log.txt.
+
+    The log file is created only once the run has written its config.json (run.py refuses a non-empty new
+    --out directory); the lines before that are held in memory until then.
+    """
+
+    def __init__(self, cell: Cell, env: dict[str, str]):
+        self.cell, self.t0, self.signalled, self.signalled_at = cell, time.monotonic(), 0, 0.0
+        self.command = [sys.executable, "-m", "cpig_jax.run", *cell.argv]
+        self.proc = subprocess.Popen(
+            self.command,
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,  # signals reach it only through this parent, exactly once each
+        )
+        stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+        self.pending = [f"[reproduce {stamp}] python -m cpig_jax.run {' '.join(cell.argv)}\n".encode()]
+        self.pump = threading.Thread(target=self._pump, daemon=True)
+        self.pump.start()
+
+    def _pump(self) -> None:
+        log = None
+        for line in iter(self.proc.stdout.readline, b""):
+            if log is None:
+                self.pending.append(line)
+                if (self.cell.dir / "config.json").exists():
+                    log = self._open_log()
+            else:
+                log.write(line)
+                log.flush()
+        if log is None:
+            log = self._open_log()
+        log.close()
+
+    def _open_log(self):
+        self.cell.dir.mkdir(parents=True, exist_ok=True)
+        log = open(self.cell.dir / "log.txt", "ab")
+        log.writelines(self.pending)
+        log.flush()
+        return log
+
+    def signal(self) -> None:
+        """SIGTERM: the run finishes its chunk, checkpoints and exits 143; a second one aborts it."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            self.signalled, self.signalled_at = self.signalled + 1, time.monotonic()
+
+    def finish(self) -> int:
+        rc = self.proc.wait()
+        self.pump.join()
+        self.cell.wall_s = time.monotonic() - self.t0
+        return rc
+
+
+def write_cell_json(cell: Cell, scale: Scale, run: Running, rc: int, device: dict, parent_argv: list[str]):
+    path = cell.dir / "cell.json"
+    if not cell.dir.is_dir():
+        return
+    previous = json.loads(path.read_text()) if path.exists() else {}
+    session = {
+        "command": ["python", "-m", "cpig_jax.run", *cell.argv],
+        "reproduce_command": ["python", "experiments/reproduce.py", *parent_argv],
+        **device,
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "wall_s": round(cell.wall_s, 1),
+        "exit_status": rc,
+        "reached_step": last_step(cell.dir),
+    }
+    sessions = [*previous.get("sessions", []), session]
+    record = {
+        "table": cell.table,
+        "cell": cell.name,
+        "task": cell.task,
+        "reward": cell.reward,
+        "algo": cell.algo,
+        "scale": scale.name,
+        "scale_label": scale.label or "paper protocol",
+        "steps": cell.steps,
+        "status": cell.status,
+        "command": sessions[0]["command"],
+        "platform": session["platform"],
+        "device_kind": session["device_kind"],
+        "date": sessions[0]["date"],
+        "wall_s": round(sum(s["wall_s"] for s in sessions), 1),
+        "sessions": sessions,
+    }
+    from cpig_jax import outputs
+
+    outputs.write_json(path, record)
+
+
+def last_step(cell_dir: Path) -> int | None:
+    rows = rr.read_cell(cell_dir)
+    return None if rows is None else max(r["step"] for r in rows)
+
+
+def after_cell(cell: Cell, scale: Scale, run: Running, rc: int, device: dict, args, parent_argv) -> None:
+    if rc == 0:
+        cell.status = "done"
+        if not args.keep_checkpoints:
+            shutil.rmtree(cell.dir / "checkpoints", ignore_errors=True)
+        if scale.label:
+            relabel_curve(cell, scale)
+    elif rc in (130, 143) or rc < 0:  # stopped by a signal: resumable from its last checkpoint
+        cell.status = f"stopped at step {last_step(cell.dir) or 0:,} (resumable)"
     else:
-        argv = ["--env", env, "--reward", args.reward, "--algo", algo, "--seeds", str(args.seeds)]
-        argv += ["--steps", str(steps), "--out", str(cell_dir)]
-        if args.smoke:
-            argv += SMOKE_FLAGS
-            for item in SMOKE_SET:
-                argv += ["--set", item]
-        for item in args.set:
-            argv += ["--set", item]
-        print(f"[run] {cell_dir.name}: python -m cpig_jax.run {' '.join(argv)}", flush=True)
-    return run_cli.main(argv)
+        cell.status = f"failed (exit {rc}; see {cell.dir / 'log.txt'})"
+    write_cell_json(cell, scale, run, rc, device, parent_argv)
 
 
-def final_metric(cell_dir: Path, column: str) -> tuple[float, float, int] | None:
-    """Mean and std over seeds of `column` at the last evaluation, and that step (from metrics.csv)."""
-    path = cell_dir / "metrics.csv"
-    if not path.exists():
-        return None
-    _, rows = run_cli.outputs.read_rows(path)
-    if not rows:
-        return None
-    last = max(r["step"] for r in rows)
-    values = np.array([r[column] for r in rows if r["step"] == last and column in r], float)
-    if values.size == 0:
-        return None
-    return float(np.mean(values)), float(np.std(values)), int(last)
+def relabel_curve(cell: Cell, scale: Scale) -> None:
+    """A CPU-scale cell's curve.png carries the label in its title, like every figure of that protocol."""
+    from cpig_jax import outputs
+
+    rows = rr.read_cell(cell.dir)
+    if rows:
+        title = f"{scale.label}: {cell.task} ({cell.reward}), {cell.algo}"
+        outputs.plot_curve(rows, rr.sweep_keys_of(rows), cell.dir / "curve.png", title)
 
 
-def ordering(measured: dict[str, float], paper: dict[str, float]) -> str:
-    common = [a for a in paper if a in measured and np.isfinite(measured[a])]
-    if len(common) < 2:
-        return "-"
-    ours = sorted(common, key=lambda a: -measured[a])
-    theirs = sorted(common, key=lambda a: -paper[a])
-    best = "best agrees" if ours[0] == theirs[0] else f"best differs (ours {ours[0]}, paper {theirs[0]})"
-    return (
-        f"{best}; ranking {' > '.join(ours)} ({'same' if ours == theirs else 'paper: ' + ' > '.join(theirs)})"
-    )
+class Stop:
+    """SIGINT/SIGTERM to this parent: launch nothing more and pass SIGTERM on to the running cells."""
+
+    def __init__(self):
+        self.requested = False
+        self.running: list[Running] = []
+
+    def handle(self, signum, frame) -> None:
+        self.requested = True
+        print(f"\n{signal.Signals(signum).name}: stopping the running cells (they checkpoint)", flush=True)
+        for run in self.running:
+            run.signal()
 
 
-def report(table: str, out: Path, cell_list: list[tuple[str, str]]) -> str:
-    # Reacher: coverage during exploration, i.e. of the training episodes (the paper's 83% vs 62%).
-    column = "train_coverage" if table == "reacher" else "eval_return"
-    lines = [f"# {table}: final {column} (mean +- std over seeds) vs the paper", ""]
-    lines += ["| env | algo | steps | ours | paper |", "|---|---|---:|---:|---:|"]
-    by_env: dict[str, dict[str, float]] = {}
-    for env, algo in cell_list:
-        got = final_metric(out / table / f"{env}-{algo}", column)
-        if table == "reacher":
-            paper = REACHER_COVERAGE.get(algo)
-        else:
-            paper = TABLE1.get(env, {}).get(algo) if table == "table1" or algo == "cpig" else None
-        paper_text = "-" if paper is None else f"{paper:g}"
-        if got is None:
-            lines.append(f"| {env} | {algo} | - | not run | {paper_text} |")
-            continue
-        mean, std, step = got
-        by_env.setdefault(env, {})[algo] = mean
-        lines.append(f"| {env} | {algo} | {step:,} | {mean:.2f} +- {std:.2f} | {paper_text} |")
-    if table in ("table1", "reacher"):
-        lines += ["", "| env | ordering vs the paper |", "|---|---|"]
-        for env, measured in by_env.items():
-            paper = REACHER_COVERAGE if table == "reacher" else TABLE1[env]
-            lines.append(f"| {env} | {ordering(measured, paper)} |")
-    return "\n".join(lines) + "\n"
+def run_cells(todo: list[Cell], scale: Scale, args: argparse.Namespace, parent_argv: list[str]) -> None:
+    """Up to args.parallel cells at once; with a budget, stop launching when one cannot fit and stop the
+    running ones (SIGTERM, so they checkpoint) grace_s before it ends."""
+    pending, stop, device, finished_walls = list(todo), Stop(), None, []
+    t0, env = time.monotonic(), cell_env(args.parallel)
+    deadline = t0 + args.budget_s if args.budget_s else None
+    previous = [signal.signal(s, stop.handle) for s in (signal.SIGINT, signal.SIGTERM)]
+    try:
+        while pending or stop.running:
+            now = time.monotonic()
+            while pending and len(stop.running) < args.parallel and not stop.requested:
+                need = args.cell_s or max(finished_walls, default=DEFAULT_CELL_S)
+                if deadline is not None and deadline - args.grace_s - now < need:
+                    left = max(0.0, deadline - now)
+                    for cell in pending:
+                        cell.action = "budget"
+                        cell.status = f"not started: needs ~{need:.0f} s, {left:.0f} s of --budget-s left"
+                        print(f"[budget] {cell.name}: {cell.status}", flush=True)
+                    pending.clear()
+                    break
+                device = device or probe_device()
+                cell = pending.pop(0)
+                print(
+                    f"[{cell.action}] {cell.name}: python -m cpig_jax.run {' '.join(cell.argv)}", flush=True
+                )
+                stop.running.append(Running(cell, env))
+            if deadline is not None:
+                stop_due(stop.running, deadline, args.grace_s, now)
+            for run in [r for r in stop.running if r.proc.poll() is not None]:
+                stop.running.remove(run)
+                rc = run.finish()
+                after_cell(run.cell, scale, run, rc, device, args, parent_argv)
+                if rc == 0:
+                    finished_walls.append(run.cell.wall_s)
+                print(f"[{run.cell.status.split(' ')[0]}] {run.cell.name}: {run.cell.status}", flush=True)
+            time.sleep(0.2)
+    finally:
+        for sig, handler in zip((signal.SIGINT, signal.SIGTERM), previous, strict=True):
+            signal.signal(sig, handler)
 
 
-def main(argv=None) -> int:
+def stop_due(running: list[Running], deadline: float, grace_s: float, now: float) -> None:
+    """SIGTERM each running cell grace_s before the deadline (again at the deadline, which aborts it).
+
+    A new run installs its signal handler before it writes config.json, so the first signal waits for that
+    file (until the deadline): an earlier one would kill it before it could save anything.
+    """
+    for run in running:
+        if run.signalled == 0 and now >= deadline - grace_s:
+            if now >= deadline or (run.cell.dir / "config.json").exists():
+                print(f"[budget] {run.cell.name}: time is up, SIGTERM (it checkpoints)", flush=True)
+                run.signal()
+        elif run.signalled == 1 and now >= max(deadline, run.signalled_at + 5.0):
+            run.signal()
+
+
+def summary_table(cell_list: list[Cell]) -> str:
+    lines = ["| cell | status | wall s | log |", "|---|---|---:|---|"]
+    for cell in cell_list:
+        log = cell.dir / "log.txt"
+        wall = f"{cell.wall_s:.0f}" if cell.wall_s else "-"
+        lines.append(f"| {cell.name} | {cell.status} | {wall} | {log if log.exists() else '-'} |")
+    return "\n".join(lines)
+
+
+def report_cells(table: str, selected: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """The table's own cells, then any other selected ones: the written report always covers the table."""
+    own = cells(table, None, None)
+    return own + [c for c in selected if c not in own]
+
+
+def write_report(table: str, scale: Scale, out: Path, cell_list, reward: str, update_results: bool) -> str:
+    """<out>/<table>.md and the figures; the RESULTS.md section when `update_results`."""
+    text = rr.report(rr.Layout(out, table, reward, scale.label), cell_list)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{table}.md").write_text(text)
+    if update_results and RESULTS_MD.exists():
+        body = results_section(table, scale, out, reward)
+        name = rr.section_name(table, scale.name)
+        RESULTS_MD.write_text(rr.replace_section(RESULTS_MD.read_text(), name, body))
+    return text
+
+
+def results_section(table: str, scale: Scale, out: Path | None = None, reward: str = "sparse") -> str:
+    """A table's RESULTS.md section: its own cells, figure links relative to the repository root."""
+    out = out or scale.out
+    link_root = f"{out.resolve().relative_to(REPO)}/"
+    layout = rr.Layout(out, table, reward, scale.label, link_root)
+    return rr.report(layout, cells(table, None, None), write_figures=False)
+
+
+def refresh_results_md(path: Path = RESULTS_MD) -> None:
+    """Every generated section of RESULTS.md from the committed results; the hand-written text stays."""
+    text = path.read_text()
+    for scale in SCALES.values():
+        for table in TABLES:
+            text = rr.replace_section(text, rr.section_name(table, scale.name), results_section(table, scale))
+    path.write_text(text)
+
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("table", choices=["table1", "ablation", "reacher", "table2"])
-    p.add_argument("--envs", help=f"comma list (default: every env of the table): {', '.join(TABLE1)}")
-    p.add_argument("--algos", help="comma list (default: the table's methods)")
-    p.add_argument("--reward", default="sparse", choices=["sparse", "dense"])
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--steps", type=int, help="env steps per seed (default: the paper's, MPE 2M, MuJoCo 5M)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="passed to every cell")
-    p.add_argument("--out", type=Path, default=Path("runs/reproduce"))
-    p.add_argument(
-        "--report-only", action="store_true", help="print the table from what is done; run nothing"
+    a = p.add_argument
+    a("table", choices=[*TABLES, "table2"])
+    a("--envs", help=f"comma list (default: every env of the table): {', '.join(TABLE1)}")
+    a("--algos", help="comma list (default: the table's methods)")
+    a("--reward", default="sparse", choices=["sparse", "dense"])
+    a("--scale", default="paper", choices=list(SCALES), help="paper: the paper's protocol; cpu: CPU-scale")
+    a("--seeds", type=int, help="seeds per cell (default: 5 paper, 3 cpu)")
+    a(
+        "--steps",
+        type=int,
+        help="env steps per seed for every cell (default: paper 2M MPE / 5M MuJoCo; cpu 100k)",
     )
-    p.add_argument("--smoke", action="store_true", help="tiny networks and loop (CPU test)")
-    args = p.parse_args(argv)
+    a("--set", action="append", default=[], metavar="KEY=VALUE", help="passed to every new cell")
+    a("--out", type=Path, help="results root (default: experiments/results/reproduce[_cpu])")
+    a("--parallel", type=int, default=1, metavar="K", help="cells run side by side (default 1)")
+    a("--budget-s", type=float, metavar="S", help="launch no cell that cannot fit in S seconds from now")
+    a("--cell-s", type=float, metavar="S", help="with --budget-s: a cell's expected seconds")
+    a("--grace-s", type=float, default=DEFAULT_GRACE_S, metavar="S", help="SIGTERM this long before the end")
+    a("--keep-checkpoints", action="store_true", help="keep a finished cell's checkpoints (to extend it)")
+    a(
+        "--report-only",
+        action="store_true",
+        help="rebuild the table and figures from what is done; run nothing",
+    )
+    a("--no-results-md", action="store_true", help="do not update RESULTS.md")
+    a("--smoke", action="store_true", help="tiny networks and loop (CPU test)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
     if args.table == "table2":
         from experiments import bench_time
 
         bench_time.main(["--sections", "1", *(["--smoke"] if args.smoke else [])])
         return 0
-    cell_list = cells(
+    if args.parallel < 1:
+        raise SystemExit(f"--parallel={args.parallel}: must be >= 1")
+    scale = SCALES[args.scale]
+    out = args.out or scale.out
+    args.seeds = args.seeds or scale.seeds
+    selected = cells(
         args.table,
         args.envs.split(",") if args.envs else None,
         args.algos.split(",") if args.algos else None,
     )
+    cell_list = [
+        Cell(
+            args.table,
+            task,
+            algo,
+            args.reward,
+            args.steps or scale.steps(task),
+            out / args.table / rr.cell_name(task, args.reward, algo),
+        )
+        for task, algo in selected
+    ]
+    failed = False
     if not args.report_only:
-        for env, algo in cell_list:
-            rc = run_cell(
-                args.out / args.table / f"{env}-{algo}", env, algo, cell_steps(env, args.steps), args
-            )
-            if rc != 0:
-                print(
-                    f"[error] {env}-{algo} exited with {rc}; the table below shows what is done", flush=True
-                )
-                break
-    text = report(args.table, args.out, cell_list)
-    print(text)
-    (args.out / f"{args.table}.md").parent.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{args.table}.md").write_text(text)
-    return 0
+        for cell in cell_list:
+            plan_cell(cell, scale, args)
+            if cell.action in ("skip", "stale"):
+                print(f"[{cell.action}] {cell.name}: {cell.status}", flush=True)
+        run_cells([c for c in cell_list if c.action in ("resume", "fresh")], scale, args, argv)
+        print(summary_table(cell_list), flush=True)
+        failed = any(c.status.startswith("failed") for c in cell_list)
+    update = not args.no_results_md and args.out is None and args.reward == "sparse"
+    print(write_report(args.table, scale, out, report_cells(args.table, selected), args.reward, update))
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
-"""experiments/reproduce.py: one command per paper table, resumable, checked against SPEC section 5."""
+"""experiments/reproduce.py and reproduce_report.py: cells, protocols, parallel runs, report, RESULTS.md."""
 
+import json
 import os
 import sys
 
@@ -9,39 +10,160 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from experiments import reproduce  # noqa: E402
+from experiments import reproduce_report as rr  # noqa: E402
 
 
-def write_metrics(cell_dir, rows):
+def write_metrics(cell_dir, rows, sweep=None):
+    """rows: (step, seed, eval_return, train_coverage[, sweep value]) as run.py writes them."""
     cell_dir.mkdir(parents=True)
-    lines = ["step,seed,eval_return,train_coverage"]
-    lines += [f"{step},{seed},{ret},{cov}" for step, seed, ret, cov in rows]
+    cols = ["step", "seed", *([sweep] if sweep else []), "wall_time", "eval_return", "train_coverage"]
+    lines = [",".join(cols)]
+    for step, seed, ret, cov, *point in rows:
+        lines.append(",".join(map(str, [step, seed, *point, 1.0, ret, cov])))
     (cell_dir / "metrics.csv").write_text("\n".join(lines) + "\n")
 
 
-def test_ordering_against_the_paper():
-    paper = reproduce.TABLE1["navigation"]  # cpig 19.3 > hasac 10.4 > hatd3 8.9 > mappo 4.2
-    assert (
-        reproduce.ordering({"cpig": 3.0, "hatd3": 1.0}, paper) == "best agrees; ranking cpig > hatd3 (same)"
-    )
-    text = reproduce.ordering({"cpig": 1.0, "hatd3": 2.0, "hasac": 0.5}, paper)
-    assert text.startswith("best differs (ours hatd3, paper cpig)")
-    assert text.endswith("(paper: cpig > hasac > hatd3)")
-    assert reproduce.ordering({"cpig": 1.0}, paper) == "-"
-
-
-def test_report_takes_the_last_evaluation_of_every_seed(tmp_path):
-    # cpig: last eval (step 200) returns 4 and 6 -> 5.00 +- 1.00; hatd3 only has step 100
+def two_seeds(cell_dir, final_a, final_b, first=0.0):
+    """Two seeds, evaluations at steps 100 and 200; the last one returns final_a and final_b."""
     write_metrics(
-        tmp_path / "table1" / "navigation-cpig",
-        [(100, 0, 1, 0), (100, 1, 1, 0), (200, 0, 4, 0), (200, 1, 6, 0)],
+        cell_dir, [(100, 0, first, 0), (100, 1, first, 0), (200, 0, final_a, 0), (200, 1, final_b, 0)]
     )
-    write_metrics(tmp_path / "table1" / "navigation-hatd3", [(100, 0, 2, 0), (100, 1, 3, 0)])
-    cells = reproduce.cells("table1", ["navigation"], ["cpig", "hatd3", "mappo"])
-    text = reproduce.report("table1", tmp_path, cells)
-    assert "| navigation | cpig | 200 | 5.00 +- 1.00 | 19.3 |" in text
-    assert "| navigation | hatd3 | 100 | 2.50 +- 0.50 | 8.9 |" in text
-    assert "| navigation | mappo | - | not run | 4.2 |" in text
-    assert "| navigation | best agrees; ranking cpig > hatd3 (same) |" in text
+
+
+def test_last_evaluation_mean_std_per_cell_and_per_sweep_point(tmp_path):
+    rows = [(100, 0, 1, "nan", 0.2), (200, 0, 4, 0.5, 0.2), (200, 1, 6, "nan", 0.2), (200, 0, 9, 1.0, 0.8)]
+    write_metrics(tmp_path / "c", rows, sweep="mask_keep_prob")
+    methods = rr.methods_of("cpig_mask_sweep", rr.read_cell(tmp_path / "c"))
+    assert list(methods) == ["cpig_mask_sweep[mask_keep_prob=0.2]", "cpig_mask_sweep[mask_keep_prob=0.8]"]
+    low = methods["cpig_mask_sweep[mask_keep_prob=0.2]"]
+    assert rr.last_stat(low, "eval_return") == rr.Stat(5.0, 1.0, 200, 2)
+    # train_* is NaN where no training episode ended: that seed is left out of the mean
+    assert rr.last_stat(low, "train_coverage") == rr.Stat(0.5, 0.0, 200, 2)
+    assert rr.ranking({"a": 1.0, "b": 3.0, "c": float("nan")}) == ["b", "a"]
+    assert rr.relative_gap(12.0, 10.0) == pytest.approx(0.2)
+    assert rr.relative_gap(-4.8, -16.9) == pytest.approx(12.1 / 16.9)  # negative returns: |best|
+
+
+def test_paper_average_claim_arithmetic():
+    cpig, name, best, gap = rr.gap_of_averages(rr.TABLE1)
+    assert (round(cpig, 2), name, round(best, 2)) == (291.98, "hasac", 244.3)  # the paper writes 291.9
+    assert gap == pytest.approx(0.1952, abs=1e-4)  # "about 20%"
+    # per task (CPIG - best baseline) / |best|: 8.9/10.4, 7.7/10.4, 11.1/38.9, 160/805, 12.1/16.9, 82.3/622
+    assert rr.mean_of_gaps(rr.TABLE1) == pytest.approx(2.92856 / 6, abs=1e-5)
+    assert "+19.5% (paper: about 20%)" in rr.paper_average_check()
+
+
+def test_table1_report_rows_sum_scale_ranking_and_gap(tmp_path):
+    cells = reproduce.cells("table1", ["navigation", "hopper_3x1"], None)
+    layout = rr.Layout(tmp_path, "table1")
+    for algo, (a, b) in {"cpig": (4, 6), "hatd3": (3, 3), "hasac": (1, 1), "mappo": (0, 2)}.items():
+        two_seeds(layout.cell_dir("navigation", algo), a, b)
+    for algo, value in {"cpig": -10, "hatd3": -20}.items():
+        two_seeds(layout.cell_dir("hopper_3x1", algo), value, value)
+    text = rr.report(layout, cells)
+    # mean over agents 5 +- 1; the sum-over-agents column x 3 for Navigation; no such column for MuJoCo
+    assert "| navigation | cpig | 200 | 2 | 5.00 +- 1.00 | 15.00 +- 3.00 | 19.3 |" in text
+    assert "| navigation | mappo | 200 | 2 | 1.00 +- 1.00 | 3.00 +- 3.00 | 4.2 |" in text
+    assert "| hopper_3x1 | hatd3 | 200 | 2 | -20.00 +- 0.00 | - | -33.6 |" in text
+    assert "| hopper_3x1 | hasac | - | - | not run | - | -16.9 |" in text
+    # ours cpig > hatd3 > hasac > mappo; the paper's cpig > hasac > hatd3 > mappo
+    assert "| navigation | cpig > hatd3 > hasac > mappo | cpig > hasac > hatd3 > mappo | yes | no |" in text
+    assert "| hopper_3x1 | cpig > hatd3 | cpig > hatd3 | yes | yes (2 of 4 methods run) |" in text
+    # gaps: (5 - 3) / 3 and (-10 - -20) / 20; the paper's (19.3 - 10.4) / 10.4 and (-4.8 - -16.9) / 16.9
+    assert "| navigation | 5.00 | hatd3 3.00 | +66.7% | 19.3 | hasac 10.4 | +85.6% |" in text
+    assert "| hopper_3x1 | -10.00 | hatd3 -20.00 | +50.0% | -4.8 | hasac -16.9 | +71.6% |" in text
+    assert "| average of the per-task gaps (2 tasks) | | | +58.3% | | | +78.6% |" in text
+    # only navigation has all four methods: averages there, ours and the paper's
+    assert "| averages over the 1 tasks with all four methods | 5.00 | hatd3 3.00 | +66.7% | 19.3 |" in text
+    assert rr.paper_average_check() in text
+    assert "![navigation-sparse](table1/navigation-sparse.png)" in text
+    assert (tmp_path / "table1" / "navigation-sparse.png").stat().st_size > 0
+
+
+def test_reacher_and_ablation_reports(tmp_path):
+    layout = rr.Layout(tmp_path, "reacher", label="CPU-scale")
+    write_metrics(
+        layout.cell_dir("reacher4_2x1", "cpig"), [(100, 0, 0, 0.25), (200, 0, 50, 0.75), (200, 1, 0, 1)]
+    )
+    text = rr.report(layout, reproduce.cells("reacher", None, None))
+    assert text.startswith("### CPU-scale: Reacher4")
+    assert "| reacher4_2x1 | cpig | 200 | 2 | 0.88 +- 0.12 | 0.83 |" in text
+    assert "| reacher4_2x1 | hasac | - | - | not run | 0.62 |" in text
+    assert (tmp_path / "reacher" / "reacher4_2x1-sparse-coverage.png").exists()
+    layout = rr.Layout(tmp_path, "ablation")
+    two_seeds(layout.cell_dir("navigation", "cpig"), 2, 2)
+    two_seeds(layout.cell_dir("navigation", "cpig_wo_ig"), 3, 3)
+    text = rr.report(layout, reproduce.cells("ablation", ["navigation"], None))
+    assert "| navigation | cpig_wo_ig > cpig | cpig first | no (ours: cpig_wo_ig) | - |" in text
+    assert "| navigation | 2.00 | cpig_wo_ig 3.00 | -33.3% |" in text
+
+
+def test_report_only_on_an_empty_results_dir_says_not_run(tmp_path, capsys):
+    assert reproduce.main(["table1", "--report-only", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "No cell run yet (24 cells: not run)." in out
+    assert (tmp_path / "table1.md").read_text() in out
+
+
+def test_marker_replacement_keeps_the_hand_written_text():
+    text = "# head\nverdict: kept\n<!-- BEGIN GENERATED t -->\nold\n<!-- END GENERATED t -->\ntail kept\n"
+    new = rr.replace_section(text, "t", "new table\n")
+    kept = "# head\nverdict: kept\n<!-- BEGIN GENERATED t -->\nnew table\n<!-- END GENERATED t -->\n"
+    assert new == kept + "tail kept\n"
+    assert rr.read_section(new, "t") == "new table\n"
+    assert rr.replace_section(new, "t", "new table\n") == new
+    with pytest.raises(ValueError, match="no generated section 'u'"):
+        rr.replace_section(text, "u", "x")
+
+
+def test_results_md_matches_the_committed_results():
+    """RESULTS.md's generated sections are exactly what --report-only rebuilds from experiments/results."""
+    text = (reproduce.REPO / "RESULTS.md").read_text()
+    for scale in reproduce.SCALES.values():
+        for table in reproduce.TABLES:
+            expected = reproduce.results_section(table, scale)
+            assert rr.read_section(text, rr.section_name(table, scale.name)) == expected, (table, scale.name)
+            if scale.label:
+                assert expected.startswith(f"### {scale.label}: ")
+
+
+def test_cpu_scale_gives_every_method_64_wide_networks_and_the_same_update_ratio(tmp_path):
+    args = reproduce.build_parser().parse_args(["table1", "--scale", "cpu"])
+    args.seeds = 3
+    runs = {}
+    for algo in ("cpig", "cpig_wo_sr", "hatd3", "hasac", "mappo"):
+        cell = reproduce.Cell("table1", "halfcheetah_2x3", algo, "sparse", 100_000, tmp_path / algo)
+        argv = reproduce.fresh_argv(cell, reproduce.SCALES["cpu"], args)
+        runs[algo] = {argv[i + 1] for i in range(len(argv) - 1) if argv[i] == "--set"}
+        assert ["--steps", "100000"] == argv[argv.index("--steps") : argv.index("--steps") + 2]
+        assert argv[argv.index("--eval-every") + 1] == "5000"
+        assert {"actor_hidden=64", "harl_hidden=64,64", "mappo_hidden=64,64"} <= runs[algo]
+    for algo in ("cpig", "cpig_wo_sr", "hatd3", "hasac"):
+        assert {"updates_per_step=2", "batch_size=256"} <= runs[algo]
+    assert "updates_per_step=2" not in runs["mappo"]  # on-policy: its own rollouts
+    sweep = reproduce.Cell("ablation", "navigation", "cpig_mask_sweep", "sparse", 10, tmp_path / "s")
+    argv = reproduce.fresh_argv(sweep, reproduce.SCALES["paper"], args)
+    assert argv[-2:] == ["--sweep", "mask_keep_prob=0.2,0.8"] and "--set" not in argv
+
+
+def test_budget_refuses_to_start_a_cell_that_cannot_fit(tmp_path, capsys):
+    argv = ["table1", "--envs", "navigation", "--algos", "cpig", "--smoke", "--out", str(tmp_path)]
+    assert reproduce.main([*argv, "--budget-s", "30", "--cell-s", "60", "--grace-s", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "[budget] navigation-sparse-cpig: not started: needs ~60 s, 30 s of --budget-s left" in out
+    assert not (tmp_path / "table1" / "navigation-sparse-cpig").exists()
+
+
+def test_a_finished_cell_run_with_fewer_steps_is_stale_not_rerun(tmp_path, capsys):
+    cell_dir = tmp_path / "table1" / "navigation-sparse-cpig"
+    two_seeds(cell_dir, 1, 1)
+    (cell_dir / "config.json").write_text("{}")
+    (cell_dir / "summary.json").write_text(json.dumps({"points": [{"final_step": 200}]}))
+    argv = ["table1", "--envs", "navigation", "--algos", "cpig", "--out", str(tmp_path)]
+    assert reproduce.main([*argv, "--steps", "200"]) == 0
+    assert "[skip] navigation-sparse-cpig: done" in capsys.readouterr().out
+    assert reproduce.main([*argv, "--steps", "300"]) == 0
+    assert "[stale] navigation-sparse-cpig: stale: finished at step 200 < 300" in capsys.readouterr().out
 
 
 def test_unknown_env_is_refused_with_the_allowed_names():
@@ -50,25 +172,31 @@ def test_unknown_env_is_refused_with_the_allowed_names():
 
 
 @pytest.mark.slow
-def test_table1_cell_runs_resumes_and_is_skipped_when_done(tmp_path, capsys):
-    base = [
-        "table1",
-        "--envs",
-        "navigation",
-        "--algos",
-        "cpig",
-        "--seeds",
-        "2",
-        "--smoke",
-        "--out",
-        str(tmp_path),
-    ]
-    assert reproduce.main([*base, "--steps", "200"]) == 0
-    assert "| navigation | cpig | 200 |" in capsys.readouterr().out
-    assert reproduce.main([*base, "--steps", "300"]) == 0  # resumes from the step-200 checkpoint
+def test_two_cells_side_by_side_stop_on_budget_resume_and_keep_only_small_files(tmp_path, capsys):
+    base = ["table1", "--envs", "navigation", "--algos", "cpig,mappo", "--seeds", "2", "--smoke"]
+    base += ["--steps", "300", "--out", str(tmp_path), "--parallel", "2"]
+    cell_dirs = [tmp_path / "table1" / f"navigation-sparse-{algo}" for algo in ("cpig", "mappo")]
+    # The budget's grace period starts at once: each cell gets SIGTERM when its config.json is written,
+    # finishes its first chunk (100 steps), checkpoints and exits 143.
+    assert reproduce.main([*base, "--budget-s", "400", "--grace-s", "399", "--cell-s", "0.1"]) == 0
     out = capsys.readouterr().out
-    assert "[resume] navigation-cpig to 300 steps" in out and "| navigation | cpig | 300 |" in out
-    assert reproduce.main([*base, "--steps", "300"]) == 0
+    for cell_dir in cell_dirs:
+        assert f"| {cell_dir.name} | stopped at step 100 (resumable) |" in out
+        assert (cell_dir / "checkpoints").is_dir()
+    assert reproduce.main(base) == 0  # resumes both, side by side, to 300 steps
     out = capsys.readouterr().out
-    assert "[skip] navigation-cpig: done" in out
-    assert (tmp_path / "table1.md").read_text().count("| navigation | cpig | 300 |") == 1
+    assert "[resume] navigation-sparse-cpig" in out and "| navigation | mappo | 300 | 2 |" in out
+    for cell_dir in cell_dirs:
+        assert f"| {cell_dir.name} | done |" in out
+        assert sorted(p.name for p in cell_dir.iterdir()) == sorted(reproduce.SMALL_FILES)
+        record = json.loads((cell_dir / "cell.json").read_text())
+        assert [s["exit_status"] for s in record["sessions"]] == [143, 0]
+        assert [s["reached_step"] for s in record["sessions"]] == [100, 300]
+        assert record["platform"] == "cpu" and record["scale"] == "paper" and record["status"] == "done"
+        assert (
+            record["command"][:3] == ["python", "-m", "cpig_jax.run"]
+            and "--smoke" in record["sessions"][1]["reproduce_command"]
+        )
+        assert "env steps" in (cell_dir / "log.txt").read_text()
+    assert reproduce.main(base) == 0
+    assert "[skip] navigation-sparse-cpig: done" in capsys.readouterr().out
