@@ -310,6 +310,7 @@ def write_cell_json(cell: Cell, scale: Scale, run: Running, rc: int, device: dic
         "reached_step": last_step(cell.dir),
     }
     sessions = [*previous.get("sessions", []), session]
+    config = json.loads((cell.dir / "config.json").read_text()) if (cell.dir / "config.json").exists() else {}
     record = {
         "table": cell.table,
         "cell": cell.name,
@@ -321,8 +322,11 @@ def write_cell_json(cell: Cell, scale: Scale, run: Running, rc: int, device: dic
         "steps": cell.steps,
         "status": cell.status,
         "command": sessions[0]["command"],
+        "device": f"{session['platform']} ({session['device_kind']})",
         "platform": session["platform"],
         "device_kind": session["device_kind"],
+        # the evaluation's action selection (SPEC 1.6), when this version of the config has it
+        "eval_candidates": config.get("config", {}).get("eval_candidates"),
         "date": sessions[0]["date"],
         "wall_s": round(sum(s["wall_s"] for s in sessions), 1),
         "sessions": sessions,

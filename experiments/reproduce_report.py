@@ -254,8 +254,8 @@ def result_rows(layout: Layout, found: dict) -> list[str]:
     lines = [head, "|---|---|---:|---:|---:|" + ("---:|" if mpe else "") + "---:|"]
     for task, methods in found.items():
         for method, got in methods.items():
-            paper = paper_value(layout.table, task, method.split("[")[0] if "[" in method else method)
-            paper_text = "-" if paper is None or "[" in method else f"{paper:g}"
+            paper = paper_value(layout.table, task, method)  # None for a sweep point's label
+            paper_text = "-" if paper is None else f"{paper:g}"
             stat = None if got is None else got[0]
             steps = "-" if stat is None else f"{stat.step:,}"
             seeds = "-" if stat is None else str(stat.n_seeds)

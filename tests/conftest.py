@@ -85,7 +85,7 @@ HEAVY_FIRST = [
     "test_learning.py",  # ~120 s
     "test_cli.py",  # ~110 s, subprocesses
     "test_multihost.py",  # ~100 s, 2 worker processes + the reference
-    "test_reproduce.py",  # ~90 s, run + resume in process
+    "test_reproduce.py",  # ~200 s (loaded machine): two cells side by side as subprocesses, stopped, resumed
     "test_run_mujoco.py",  # ~95 s, subprocess
     "test_trainer.py",  # ~75 s
     "test_learning_baselines.py",  # 6 tests of 25-75 s

@@ -174,7 +174,7 @@ def test_unknown_env_is_refused_with_the_allowed_names():
 @pytest.mark.slow
 def test_two_cells_side_by_side_stop_on_budget_resume_and_keep_only_small_files(tmp_path, capsys):
     base = ["table1", "--envs", "navigation", "--algos", "cpig,mappo", "--seeds", "2", "--smoke"]
-    base += ["--steps", "300", "--out", str(tmp_path), "--parallel", "2"]
+    base += ["--steps", "200", "--out", str(tmp_path), "--parallel", "2"]
     cell_dirs = [tmp_path / "table1" / f"navigation-sparse-{algo}" for algo in ("cpig", "mappo")]
     # The budget's grace period starts at once: each cell gets SIGTERM when its config.json is written,
     # finishes its first chunk (100 steps), checkpoints and exits 143.
@@ -183,16 +183,16 @@ def test_two_cells_side_by_side_stop_on_budget_resume_and_keep_only_small_files(
     for cell_dir in cell_dirs:
         assert f"| {cell_dir.name} | stopped at step 100 (resumable) |" in out
         assert (cell_dir / "checkpoints").is_dir()
-    assert reproduce.main(base) == 0  # resumes both, side by side, to 300 steps
+    assert reproduce.main(base) == 0  # resumes both, side by side, to 200 steps
     out = capsys.readouterr().out
-    assert "[resume] navigation-sparse-cpig" in out and "| navigation | mappo | 300 | 2 |" in out
+    assert "[resume] navigation-sparse-cpig" in out and "| navigation | mappo | 200 | 2 |" in out
     for cell_dir in cell_dirs:
         assert f"| {cell_dir.name} | done |" in out
         assert sorted(p.name for p in cell_dir.iterdir()) == sorted(reproduce.SMALL_FILES)
         record = json.loads((cell_dir / "cell.json").read_text())
         assert [s["exit_status"] for s in record["sessions"]] == [143, 0]
-        assert [s["reached_step"] for s in record["sessions"]] == [100, 300]
-        assert record["platform"] == "cpu" and record["scale"] == "paper" and record["status"] == "done"
+        assert [s["reached_step"] for s in record["sessions"]] == [100, 200]
+        assert record["device"] == "cpu (cpu)" and record["scale"] == "paper" and record["status"] == "done"
         assert (
             record["command"][:3] == ["python", "-m", "cpig_jax.run"]
             and "--smoke" in record["sessions"][1]["reproduce_command"]
