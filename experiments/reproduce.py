@@ -5,6 +5,7 @@
     python experiments/reproduce.py reacher    # Reacher4 target coverage during exploration, CPIG vs HASAC
     python experiments/reproduce.py table2     # timings: runs experiments/bench_time.py section 1
     python experiments/reproduce.py table1 --report-only   # tables and figures from the committed results
+    python experiments/reproduce.py all --report-only      # every table's, and all of RESULTS.md's sections
 
 Each cell (one task x reward x algorithm, all seeds vmapped in one `python -m cpig_jax.run`) lives in
 `<out>/<table>/<task>-<reward>-<algo>/`, with `<out>` = experiments/results/reproduce (--scale paper) or
@@ -389,7 +390,11 @@ def run_cells(todo: list[Cell], scale: Scale, args: argparse.Namespace, parent_a
     try:
         while pending or stop.running:
             now = time.monotonic()
-            while pending and len(stop.running) < args.parallel and not stop.requested:
+            if stop.requested:
+                for cell in pending:
+                    cell.status = "not started (stopped by a signal)"
+                pending.clear()
+            while pending and len(stop.running) < args.parallel:
                 need = args.cell_s or max(finished_walls, default=DEFAULT_CELL_S)
                 if deadline is not None and deadline - args.grace_s - now < need:
                     left = max(0.0, deadline - now)
@@ -482,7 +487,7 @@ def refresh_results_md(path: Path = RESULTS_MD) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     a = p.add_argument
-    a("table", choices=[*TABLES, "table2"])
+    a("table", choices=[*TABLES, "table2", "all"], help="all: every table's report (with --report-only)")
     a("--envs", help=f"comma list (default: every env of the table): {', '.join(TABLE1)}")
     a("--algos", help="comma list (default: the table's methods)")
     a("--reward", default="sparse", choices=["sparse", "dense"])
@@ -518,10 +523,15 @@ def main(argv: list[str] | None = None) -> int:
 
         bench_time.main(["--sections", "1", *(["--smoke"] if args.smoke else [])])
         return 0
+    if args.table == "all":
+        if not args.report_only:
+            raise SystemExit("all: only with --report-only (run the tables one at a time)")
+        rest = [a for a in argv if a != "all"]
+        return max(main([table, *rest]) for table in TABLES)
     if args.parallel < 1:
         raise SystemExit(f"--parallel={args.parallel}: must be >= 1")
     scale = SCALES[args.scale]
-    out = args.out or scale.out
+    out = (args.out or scale.out).resolve()  # the cells run with the repository as their working directory
     args.seeds = args.seeds or scale.seeds
     selected = cells(
         args.table,

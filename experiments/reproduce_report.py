@@ -368,13 +368,15 @@ def figure_rows(layout: Layout, found: dict, write: bool) -> list[str]:
             path, link = layout.figure(f"{name}-coverage")
             if write:
                 title = layout.title(f"{task} ({layout.reward}): coverage of the training episodes")
-                plot_methods(ran, column, path, title)
+                plot_methods(ran, column, path, title, references=REACHER_COVERAGE)
             lines.append(f"![{name}-coverage]({link})")
     return lines
 
 
-def plot_methods(by_method: dict[str, list[dict]], column: str, path: Path, title: str) -> None:
-    """One line per method: mean over seeds of `column`, +- std band."""
+def plot_methods(
+    by_method: dict[str, list[dict]], column: str, path: Path, title: str, references: dict | None = None
+) -> None:
+    """One line per method: mean over seeds of `column`, +- std band; the paper's values dashed."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -386,6 +388,8 @@ def plot_methods(by_method: dict[str, list[dict]], column: str, path: Path, titl
         n_seeds = len({r["seed"] for r in rows})
         (line,) = ax.plot(steps, means, label=f"{method} ({n_seeds} seeds)")
         ax.fill_between(steps, means - stds, means + stds, color=line.get_color(), alpha=0.2)
+        if references and method in references:
+            ax.axhline(references[method], color=line.get_color(), ls="--", lw=1, label=f"{method}, paper")
     ax.set_xlabel("env steps (per seed)")
     ax.set_ylabel(column.replace("_", " ") + " (mean +- std over seeds)")
     ax.set_title(title)
