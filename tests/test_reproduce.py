@@ -154,6 +154,27 @@ def test_budget_refuses_to_start_a_cell_that_cannot_fit(tmp_path, capsys):
     assert not (tmp_path / "table1" / "navigation-sparse-cpig").exists()
 
 
+class FakeRun:
+    def __init__(self, cell_dir):
+        self.cell = reproduce.Cell("table1", "navigation", "cpig", "sparse", 100, cell_dir)
+        self.signalled, self.signalled_at = 0, 0.0
+
+    def signal(self):
+        self.signalled += 1
+
+
+def test_budget_signals_a_cell_once_it_can_checkpoint_and_again_at_the_deadline(tmp_path):
+    started, new = FakeRun(tmp_path / "started"), FakeRun(tmp_path / "new")
+    started.cell.dir.mkdir()
+    (started.cell.dir / "config.json").write_text("{}")  # written after run.py installs its handler
+    reproduce.stop_due([started, new], deadline=100.0, grace_s=10.0, now=80.0)
+    assert (started.signalled, new.signalled) == (0, 0)  # not yet in the grace period
+    reproduce.stop_due([started, new], deadline=100.0, grace_s=10.0, now=95.0)
+    assert (started.signalled, new.signalled) == (1, 0)  # `new` has no handler yet: a signal would kill it
+    reproduce.stop_due([started, new], deadline=100.0, grace_s=10.0, now=100.0)
+    assert (started.signalled, new.signalled) == (2, 1)  # at the deadline: abort / stop whatever is left
+
+
 def test_a_finished_cell_run_with_fewer_steps_is_stale_not_rerun(tmp_path, capsys):
     cell_dir = tmp_path / "table1" / "navigation-sparse-cpig"
     two_seeds(cell_dir, 1, 1)
