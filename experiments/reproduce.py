@@ -175,10 +175,19 @@ def has_checkpoint(cell_dir: Path) -> bool:
     return ckpt.is_dir() and any(p.is_dir() and p.name.startswith("step_") for p in ckpt.iterdir())
 
 
+def arg_path(path: Path) -> str:
+    """A cell's directory as its command gives it: relative to the repository (the cells' working
+    directory) when inside it, so a recorded command works in any checkout."""
+    try:
+        return str(path.relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def fresh_argv(cell: Cell, scale: Scale, args: argparse.Namespace) -> list[str]:
     algo, extra = VARIANTS.get(cell.algo, (cell.algo, []))
     argv = ["--env", cell.task, "--reward", cell.reward, "--algo", algo, "--seeds", str(args.seeds)]
-    argv += ["--steps", str(cell.steps), "--out", str(cell.dir)]
+    argv += ["--steps", str(cell.steps), "--out", arg_path(cell.dir)]
     flags, sets = scale.settings(cell.task, algo)
     if args.smoke:
         flags, sets = {**flags, **SMOKE_FLAGS}, {**sets, **SMOKE_SET}
@@ -200,7 +209,7 @@ def plan_cell(cell: Cell, scale: Scale, args: argparse.Namespace) -> Cell:
         if not args.keep_checkpoints:
             shutil.rmtree(cell.dir / "checkpoints", ignore_errors=True)
     elif (cell.dir / "config.json").exists() and has_checkpoint(cell.dir):
-        cell.action, cell.argv = "resume", ["--resume", str(cell.dir), "--steps", str(cell.steps)]
+        cell.action, cell.argv = "resume", ["--resume", arg_path(cell.dir), "--steps", str(cell.steps)]
     elif reached is not None:
         cell.action = "stale"
         cell.status = (
@@ -257,8 +266,8 @@ class Running:
             stderr=subprocess.STDOUT,
             start_new_session=True,  # signals reach it only through this parent, exactly once each
         )
-        stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-        self.pending = [f"[reproduce {stamp}] python -m cpig_jax.run {' '.join(cell.argv)}\n".encode()]
+        self.started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+        self.pending = [f"[reproduce {self.started}] python -m cpig_jax.run {' '.join(cell.argv)}\n".encode()]
         self.pump = threading.Thread(target=self._pump, daemon=True)
         self.pump.start()
 
@@ -305,7 +314,7 @@ def write_cell_json(cell: Cell, scale: Scale, run: Running, rc: int, device: dic
         "command": ["python", "-m", "cpig_jax.run", *cell.argv],
         "reproduce_command": ["python", "experiments/reproduce.py", *parent_argv],
         **device,
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "date": run.started,  # UTC, when the session started
         "wall_s": round(cell.wall_s, 1),
         "exit_status": rc,
         "reached_step": last_step(cell.dir),

@@ -141,9 +141,15 @@ def test_cpu_scale_gives_every_method_64_wide_networks_and_the_same_update_ratio
     for algo in ("cpig", "cpig_wo_sr", "hatd3", "hasac"):
         assert {"updates_per_step=2", "batch_size=256"} <= runs[algo]
     assert "updates_per_step=2" not in runs["mappo"]  # on-policy: its own rollouts
-    sweep = reproduce.Cell("ablation", "navigation", "cpig_mask_sweep", "sparse", 10, tmp_path / "s")
+    cell_dir = reproduce.SCALES["paper"].out / "ablation" / "navigation-sparse-cpig_mask_sweep"
+    sweep = reproduce.Cell("ablation", "navigation", "cpig_mask_sweep", "sparse", 10, cell_dir)
     argv = reproduce.fresh_argv(sweep, reproduce.SCALES["paper"], args)
     assert argv[-2:] == ["--sweep", "mask_keep_prob=0.2,0.8"] and "--set" not in argv
+    # recorded commands name the cell relative to the repository, so they work in any checkout
+    assert (
+        argv[argv.index("--out") + 1]
+        == "experiments/results/reproduce/ablation/navigation-sparse-cpig_mask_sweep"
+    )
 
 
 def test_budget_refuses_to_start_a_cell_that_cannot_fit(tmp_path, capsys):
