@@ -15,6 +15,11 @@ Layout (per seed): arrays of shape [capacity_per_env, n_envs, ...], written toge
 - `returns_to_go[t]` is -inf until the episode of t ends, so it never passes R >= Q before it is known;
   `episode_last[t]` then points at the episode's last slot, so a sample can carry the state its episode was
   truncated in (R of a truncated episode misses its tail, while Q bootstraps through time limits).
+- n-step TD targets (HATD3 / HASAC, `n_step` > 1) are rebuilt at sampling time from the stored steps, so
+  nothing extra is stored per step: for a sampled t, the m = min(n, steps to its episode's end) rewards,
+  the discount gamma^m (0 if the episode terminated within them) and the state reached after them. Only
+  slots t whose t + n is written are sampled (the newest n slots are skipped; n = 1 is today's rule), so a
+  window is never cut by the write head and never bootstraps from an unwritten slot.
 """
 
 from __future__ import annotations
@@ -66,6 +71,12 @@ class Batch:
     tail_global_state: jax.Array  # [B, state_dim]
     steps_to_tail: jax.Array  # [B] float: env steps from t to the episode's end
     tail_truncated: jax.Array  # [B] bool: the episode ended by its time limit
+    # n-step TD target pieces (HATD3 / HASAC): y = nstep_reward + nstep_discount * V(nstep state). With
+    # n_step = 1 they are reward, gamma (1 - terminal), next_global_state and next_obs_history.
+    nstep_reward: jax.Array  # [B]: sum_{k<m} gamma^k r_{t+k}, m = min(n, steps to the episode's end)
+    nstep_discount: jax.Array  # [B]: gamma^m, 0 where the episode terminated within the m steps
+    nstep_global_state: jax.Array  # [B, state_dim]: the state reached after the m steps (pre-reset)
+    nstep_obs_history: jax.Array  # [B, n_agents, h, obs_dim]: the histories ending there
 
     @property
     def obs(self) -> jax.Array:
@@ -74,6 +85,30 @@ class Batch:
     @property
     def next_obs(self) -> jax.Array:
         return self.next_obs_history[..., -1, :]
+
+
+class NStep(NamedTuple):
+    reward: jax.Array  # [B] discounted reward sum over the m steps
+    discount: jax.Array  # [B] gamma^m, 0 where terminated within them
+    steps: jax.Array  # [B] int32: m
+
+
+def nstep_returns(rewards: jax.Array, terminal: jax.Array, truncated: jax.Array, gamma: jax.Array) -> NStep:
+    """n-step return pieces from the n steps t .. t+n-1 that follow a sample ([B, n] each, oldest first).
+
+    The window stops at the first step that ends an episode (terminal or truncated), inclusive: m = 1 + the
+    index of that step, or n; R = sum_{k<m} gamma^k r_{t+k}; discount = gamma^m, times 0 when the step that
+    ended it was terminal (a time-limit truncation still bootstraps).
+    """
+    n = rewards.shape[-1]
+    done = jnp.logical_or(terminal, truncated)
+    ended_before = jnp.cumsum(done, axis=-1) - done  # episode ends strictly before step k
+    alive = (ended_before == 0).astype(rewards.dtype)  # step k belongs to t's episode
+    powers = jnp.cumprod(jnp.concatenate([jnp.ones((1,)), jnp.full((n,), gamma)]).astype(rewards.dtype))
+    steps = jnp.sum(alive, axis=-1).astype(jnp.int32)
+    terminated = jnp.any(jnp.logical_and(alive > 0, terminal), axis=-1)
+    reward = jnp.sum(alive * powers[:n] * rewards, axis=-1)
+    return NStep(reward, jnp.where(terminated, 0.0, powers[steps]), steps)
 
 
 class ReplayBuffer(NamedTuple):
@@ -100,14 +135,21 @@ def discounted_returns(rewards: jax.Array, gamma: jax.Array) -> jax.Array:
     return returns
 
 
-def make_replay_buffer(env: MultiAgentEnv, buffer_size: int, n_envs: int, history_len: int) -> ReplayBuffer:
-    """Bind sizes and return the buffer's pure functions. Sizes are checked here, not inside a trace."""
+def make_replay_buffer(
+    env: MultiAgentEnv, buffer_size: int, n_envs: int, history_len: int, n_step: int = 1
+) -> ReplayBuffer:
+    """Bind sizes and return the buffer's pure functions. Sizes are checked here, not inside a trace.
+
+    `n_step` (static) sets the length of the n-step TD windows that `sample` returns (1 = 1-step targets).
+    """
     capacity = buffer_size // n_envs
     length = env.episode_length
     if capacity < 2 * length:
         raise ValueError(f"buffer holds {capacity} steps per env; need >= 2 episodes = {2 * length}")
     if history_len < 1:
         raise ValueError(f"history_len={history_len}: must be >= 1")
+    if isinstance(n_step, bool) or not isinstance(n_step, int) or not 1 <= n_step < capacity:
+        raise ValueError(f"n_step={n_step!r}: must be an integer in [1, {capacity}) (steps per env)")
     side = capacity // length + 2
     store_obs = env.obs_index is None
     n_agents, obs_dim, act_dim, state_dim = env.n_agents, env.obs_dim, env.act_dim, env.state_dim
@@ -210,21 +252,44 @@ def make_replay_buffer(env: MultiAgentEnv, buffer_size: int, n_envs: int, histor
         obs = jnp.where(valid[:, :, None, None], obs, 0.0)
         return states, jnp.swapaxes(obs, 1, 2)
 
-    def sample(buf: BufferState, key: jax.Array, batch_size: int) -> Batch:
-        """Uniform over written slots except the newest (whose next slot is not written yet)."""
+    def nstep(buf: BufferState, t: jax.Array, col: jax.Array, gamma: jax.Array, batch: dict) -> dict:
+        """The n-step target pieces of t (see `Batch`); with n_step = 1 they reuse the 1-step fields."""
+        if n_step == 1:
+            discount = gamma * (1.0 - batch["terminal"].astype(batch["reward"].dtype))
+            return dict(
+                nstep_reward=batch["reward"],
+                nstep_discount=discount,
+                nstep_global_state=batch["next_global_state"],
+                nstep_obs_history=batch["next_obs_history"],
+            )
+        slots = (t[:, None] + jnp.arange(n_step)[None, :]) % capacity  # [B, n]
+        cols = col[:, None]
+        ret = nstep_returns(
+            buf.reward[slots, cols], buf.terminal[slots, cols], buf.truncated[slots, cols], gamma
+        )
+        states, obs = window(buf, (t + ret.steps - 1) % capacity, col)  # the last step of the window
+        return dict(
+            nstep_reward=ret.reward,
+            nstep_discount=ret.discount,
+            nstep_global_state=states[:, -1],
+            nstep_obs_history=obs[:, :, 1:],
+        )
+
+    def sample(buf: BufferState, key: jax.Array, batch_size: int, gamma: jax.Array) -> Batch:
+        """Uniform over written slots except the newest n_step (whose n-step window is not written yet)."""
         env_key, back_key = jax.random.split(key)
         col = jax.random.randint(env_key, (batch_size,), 0, n_envs)
         # Once the buffer has wrapped, skip the oldest history_len - 1 slots too: their history slots now hold
         # the newest data.
         limit = jnp.where(buf.size < capacity, buf.size, buf.size - history_len + 1)
-        back = jax.random.randint(back_key, (batch_size,), 1, jnp.maximum(limit, 2))
+        back = jax.random.randint(back_key, (batch_size,), n_step, jnp.maximum(limit, n_step + 1))
         t = (buf.head - 1 - back) % capacity
         states, obs = window(buf, t, col)
         # The episode's end, for bootstrapping the return-to-go of truncated episodes (SPEC 1.5, choice).
         last = buf.episode_last[t, col]
         tail_states, tail_obs = window(buf, last, col)
         steps_to_tail = (buf.t_in_episode[last, col] + 1 - buf.t_in_episode[t, col]).astype(jnp.float32)
-        return Batch(
+        fields = dict(
             obs_history=obs[:, :, :-1],
             next_obs_history=obs[:, :, 1:],
             global_state=states[:, -2],
@@ -239,6 +304,7 @@ def make_replay_buffer(env: MultiAgentEnv, buffer_size: int, n_envs: int, histor
             steps_to_tail=steps_to_tail,
             tail_truncated=buf.truncated[last, col],
         )
+        return Batch(**fields, **nstep(buf, t, col, jnp.asarray(gamma, jnp.float32), fields))
 
     nbytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(jax.eval_shape(init)))
     return ReplayBuffer(init, add, sample, capacity, n_envs, nbytes)

@@ -16,6 +16,7 @@ from flax import struct
 
 ALGOS = ("cpig", "cpig_wo_cp", "cpig_wo_ig", "cpig_wo_sr", "cpig_dm", "cpig_dpm", "hatd3", "hasac", "mappo")
 ON_POLICY_ALGOS = ("mappo",)
+N_STEP_ALGOS = ("hatd3", "hasac")  # the learners whose TD targets read the buffer's n-step fields
 MPE_ENVS = ("navigation", "reference")
 
 
@@ -49,10 +50,12 @@ class Config:
     buffer_size: int = 1_000_000  # transitions per seed (split evenly over n_envs)
     batch_size: int = 256  # transitions per gradient update
     history_len: int = 4  # observations per agent history fed to the intention encoder
+    n_step: int = 1  # TD target length of hatd3 / hasac, rebuilt from the buffer at sampling (CPIG: 1) [HARL]
     # --- networks ---
     actor_hidden: int = 256  # F_theta width (3-layer MLP, Mish)
     actor_layers: int = 3
     critic_hidden: tuple[int, ...] = (256, 256, 256)  # twin critic MLP (Mish)
+    feature_norm: bool = True  # LayerNorm over the raw observation / critic input of off-policy nets (choice)
     code_dim: int = 128  # m, intention code size
     n_codes: int = 5  # K, codebook size
     encoder_hidden: int = 128
@@ -94,7 +97,9 @@ class Config:
     hatd3_policy_noise: float = 0.2  # std of the target policy smoothing noise [TD3, HARL]
     hatd3_noise_clip: float = 0.5  # the smoothing noise is clipped to [-noise_clip, noise_clip]
     hatd3_policy_delay: int = 2  # actor and target updates every this many critic updates
-    hasac_alpha_init: float = 0.2  # initial temperature of every agent (and of the critic's joint alpha)
+    hasac_alpha_init: float = (
+        1.0  # initial temperature of every agent and of the critic's (HARL: log alpha 0)
+    )
     hasac_alpha_lr: float = 3e-4  # Adam learning rate of log alpha [HARL]
     hasac_log_std_min: float = -20.0  # log-std clip of the squashed Gaussian [HARL, SAC]
     hasac_log_std_max: float = 2.0
@@ -230,6 +235,7 @@ def validate(config: Config) -> Config:
         "buffer_size",
         "batch_size",
         "history_len",
+        "n_step",
         "actor_hidden",
         "actor_layers",
         "code_dim",
@@ -280,6 +286,10 @@ def validate(config: Config) -> Config:
     if config.on_policy:  # no replay buffer and no warm-up: the buffer checks below do not apply
         return config
     per_env = config.buffer_size // config.n_envs
+    if config.n_step >= per_env:
+        raise ConfigError(
+            f"n_step={config.n_step}: must be < the buffer's steps per env, buffer_size // n_envs = {per_env}"
+        )
     if per_env < 2 * env.episode_length:
         raise ConfigError(
             f"buffer_size={config.buffer_size}: must hold at least 2 episodes "
@@ -305,6 +315,10 @@ def _validate_variants(config: Config) -> None:
         "mappo_epochs",
         "mappo_minibatches",
     )
+    if config.n_step > 1 and config.algo not in N_STEP_ALGOS:
+        raise ConfigError(
+            f"n_step={config.n_step}: only {', '.join(N_STEP_ALGOS)} use n-step; algo={config.algo} needs 1"
+        )
     if config.dpm_order not in (1, 2):
         raise ConfigError(f"dpm_order={config.dpm_order!r}: allowed: 1, 2")
     if not 0.0 < config.diffusion_beta_min < config.diffusion_beta_max:
@@ -343,11 +357,39 @@ def _validate_variants(config: Config) -> None:
             )
 
 
-# Per-algorithm settings of the papers the baselines follow, applied by `paper_config` before its `changes`.
-# HATD3 / HASAC: HARL's MAMuJoCo settings (SPEC 2): batch 1000, 20 envs, 50 updates per 50 vector steps.
-ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
-    "hatd3": dict(actor_lr=5e-4, critic_lr=1e-3, batch_size=1000, n_envs=20, updates_per_step=1),
-    "hasac": dict(actor_lr=1e-3, critic_lr=1e-3, batch_size=1000, n_envs=20, updates_per_step=1),
+# Per-algorithm settings of the papers the baselines follow, applied by `paper_config` before its `changes`:
+# algo -> family ("mpe" | "mujoco") -> settings, then algo -> env name -> per-task overrides.
+# HATD3 / HASAC: HARL's tuned configs (tuned_configs/{mamujoco,pettingzoo_mpe}/<task>/<algo>/config.json);
+# every one has batch 1000, buffer 1e6, polyak 0.005, gamma 0.99 and 1 update per vector step (train_interval
+# 50 x update_per_train 1). HATD3 MuJoCo: 10 envs, lr 5e-4 / 1e-3, exploration noise 0.1, n_step 5 (Hopper
+# 3x1, Humanoid 17x1) or 10 (HalfCheetah 2x3; used for 6x1 too; Reacher has no HARL config: family's 5).
+# HATD3 MPE (simple_spread / simple_reference continuous): 20 envs, hidden [128, 128], n_step 1.
+# HASAC MuJoCo (HalfCheetah 2x3 / 6x1; no Hopper, Humanoid or Reacher config, so those take the same):
+# 20 envs, lr 1e-3 / 1e-3, n_step 10, auto alpha (lr 3e-4). HASAC MPE: 20 envs, lr 5e-4 / 5e-4, n_step 20.
+_HARL_COMMON = dict(batch_size=1000, updates_per_step=1, tau=0.005, harl_hidden=(256, 256))
+ALGO_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
+    "hatd3": {
+        "mujoco": dict(
+            _HARL_COMMON, actor_lr=5e-4, critic_lr=1e-3, n_envs=10, exploration_noise=0.1, n_step=5
+        ),
+        "mpe": dict(
+            _HARL_COMMON,
+            actor_lr=5e-4,
+            critic_lr=1e-3,
+            n_envs=20,
+            exploration_noise=0.1,
+            n_step=1,
+            harl_hidden=(128, 128),
+        ),
+        "halfcheetah_2x3": dict(n_step=10),
+        "halfcheetah_6x1": dict(n_step=10),
+    },
+    "hasac": {
+        "mujoco": dict(
+            _HARL_COMMON, actor_lr=1e-3, critic_lr=1e-3, n_envs=20, hasac_alpha_lr=3e-4, n_step=10
+        ),
+        "mpe": dict(_HARL_COMMON, actor_lr=5e-4, critic_lr=5e-4, n_envs=20, hasac_alpha_lr=3e-4, n_step=20),
+    },
 }
 # MAPPO: the MAPPO paper's MPE settings (it uses 128 envs; 40 x 25 steps make one rollout per 1000-step
 # evaluation period); HARL's tuned MAMuJoCo settings (HalfCheetah 2x3; HARL's rollout is 200 steps, 250 here
@@ -376,7 +418,8 @@ MAPPO_DEFAULTS: dict[str, dict[str, Any]] = {
 def paper_config(env: str, reward: str = "dense", **changes: Any) -> Config:
     """The paper's settings for `env` (MPE: 2M steps, eval every 1000 steps x 20 episodes;
     MuJoCo: 5M steps, eval every 10000 steps x 40 episodes), then the baseline's own settings when
-    `changes["algo"]` is one (ALGO_DEFAULTS, MAPPO_DEFAULTS), then `changes`."""
+    `changes["algo"]` is one (ALGO_DEFAULTS by env family, then by env name; MAPPO_DEFAULTS), then
+    `changes`."""
     if env in MPE_ENVS:
         base = Config(env=env, reward=reward, total_steps=2_000_000, eval_every=1_000, eval_episodes=20)
     else:
@@ -384,5 +427,7 @@ def paper_config(env: str, reward: str = "dense", **changes: Any) -> Config:
     algo = changes.get("algo", base.algo)
     if algo == "mappo":
         base = dataclasses.replace(base, **MAPPO_DEFAULTS["mpe" if env in MPE_ENVS else "mujoco"])
-    base = dataclasses.replace(base, **ALGO_DEFAULTS.get(algo, {}))
+    family = "mpe" if env in MPE_ENVS else "mujoco"
+    for key in (family, env):  # the family's settings, then the task's own
+        base = dataclasses.replace(base, **ALGO_DEFAULTS.get(algo, {}).get(key, {}))
     return dataclasses.replace(base, **changes)

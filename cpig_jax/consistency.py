@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpig_jax.nn import MLP, mish
+from cpig_jax.nn import MLP, mish, normalize_features
 
 WEIGHTINGS = ("uniform", "karras")
 
@@ -99,12 +99,14 @@ class ConsistencyNet(nn.Module):
     returns [..., act_dim]. `u_in` is already scaled by c_in. guide_mask = 0 replaces psi by the null
     input (zeros) and the mask flag tells the network which case it is in (SPEC §1.4). psi may have
     m = 0 (ablation without intentions). guide_mask and tau broadcast against obs.shape[:-1].
+    `obs_norm`: a LayerNorm over the observation part only (`Config.feature_norm`).
     """
 
     act_dim: int
     hidden: int = 256
     n_layers: int = 3
     time_dim: int = 16
+    obs_norm: bool = False
 
     @nn.compact
     def __call__(
@@ -116,6 +118,7 @@ class ConsistencyNet(nn.Module):
         tau: jax.Array,
     ) -> jax.Array:
         batch = obs.shape[:-1]
+        obs = normalize_features(obs, self.obs_norm)
         mask = jnp.broadcast_to(jnp.asarray(guide_mask, obs.dtype), batch)
         tau = jnp.broadcast_to(jnp.asarray(tau, obs.dtype), batch)
         psi = jnp.broadcast_to(psi, batch + psi.shape[-1:]).astype(obs.dtype)

@@ -32,5 +32,6 @@ def critic_input(state: jax.Array, joint_action: jax.Array) -> jax.Array:
     return jnp.concatenate([state, jnp.broadcast_to(flat, lead + flat.shape[-1:])], axis=-1)
 
 
-def make_twin_critic(hidden: tuple[int, ...]) -> TwinCritic:
-    return TwinCritic(MLP(hidden=tuple(hidden), out_dim=1, activation="mish"))
+def make_twin_critic(hidden: tuple[int, ...], feature_norm: bool = False) -> TwinCritic:
+    """CPIG's twin critics (Mish); `feature_norm` puts a LayerNorm over the state + joint-action input."""
+    return TwinCritic(MLP(hidden=tuple(hidden), out_dim=1, activation="mish", input_norm=feature_norm))

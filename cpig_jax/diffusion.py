@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpig_jax.nn import MLP, mish
+from cpig_jax.nn import MLP, mish, normalize_features
 
 EpsFn = Callable[[jax.Array, jax.Array], jax.Array]
 
@@ -228,16 +228,19 @@ class DiffusionTimeEmbedding(nn.Module):
 
 class NoiseNet(nn.Module):
     """eps_theta(o, x_t, psi, t): an MLP (n_layers x hidden, Mish) on [obs, x_t, psi * mask, mask, emb(t)]
-    (Diffusion-QL's noise-prediction MLP, with CPIG's intention input and mask as in ConsistencyNet)."""
+    (Diffusion-QL's noise-prediction MLP, with CPIG's intention input and mask as in ConsistencyNet);
+    `obs_norm`: a LayerNorm over the observation part only (`Config.feature_norm`)."""
 
     act_dim: int
     hidden: int = 256
     n_layers: int = 3
     time_dim: int = 16
+    obs_norm: bool = False
 
     @nn.compact
     def __call__(self, obs, x, psi, guide_mask, t):
         batch = obs.shape[:-1]
+        obs = normalize_features(obs, self.obs_norm)
         mask = jnp.broadcast_to(jnp.asarray(guide_mask, obs.dtype), batch)
         psi = jnp.broadcast_to(psi, batch + psi.shape[-1:]).astype(obs.dtype)
         t = jnp.broadcast_to(jnp.asarray(t, obs.dtype), batch)

@@ -35,12 +35,23 @@ def get_activation(name: str) -> Callable[[jax.Array], jax.Array]:
     return ACTIVATIONS[name]
 
 
+def normalize_features(x: jax.Array, enabled: bool) -> jax.Array:
+    """HARL's `use_feature_normalization`: a LayerNorm (scale 1, bias 0 at init) over the raw input features.
+
+    Call it inside a compact module; it adds an `input_norm` submodule when enabled and is the identity
+    (no parameters) otherwise, so a network without it keeps its parameter tree exactly.
+    """
+    return nn.LayerNorm(name="input_norm")(x) if enabled else x
+
+
 class MLP(nn.Module):
-    """Dense layers of widths `hidden` with `activation` between them, then a linear `out_dim` layer."""
+    """Dense layers of widths `hidden` with `activation` between them, then a linear `out_dim` layer;
+    `input_norm` puts a LayerNorm over the input first (`normalize_features`)."""
 
     hidden: tuple[int, ...]
     out_dim: int
     activation: str = "mish"
+    input_norm: bool = False
 
     def __post_init__(self) -> None:
         # Validate at construction so a typo fails before anything is traced.
@@ -52,6 +63,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = get_activation(self.activation)
+        x = normalize_features(x, self.input_norm)
         for width in self.hidden:
             x = act(nn.Dense(width)(x))
         return nn.Dense(self.out_dim)(x)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from cpig_jax import consistency, diffusion
 from cpig_jax.config import Config
-from cpig_jax.nn import MLP
+from cpig_jax.nn import MLP, normalize_features
 
 
 class PolicyModel(NamedTuple):
@@ -37,7 +37,10 @@ def consistency_policy(config: Config, act_dim: int) -> PolicyModel:
         n_boundaries=config.n_boundaries,
     )
     net = consistency.ConsistencyNet(
-        act_dim=act_dim, hidden=config.actor_hidden, n_layers=config.actor_layers
+        act_dim=act_dim,
+        hidden=config.actor_hidden,
+        n_layers=config.actor_layers,
+        obs_norm=config.feature_norm,
     )
 
     def init(key, obs, psi, mask):
@@ -59,15 +62,18 @@ def consistency_policy(config: Config, act_dim: int) -> PolicyModel:
 
 
 class DeterministicNet(nn.Module):
-    """mu_theta(o, psi): an MLP (n_layers x hidden, Mish) on [obs, psi * mask, mask], tanh output (MADDPG)."""
+    """mu_theta(o, psi): an MLP (n_layers x hidden, Mish) on [obs, psi * mask, mask], tanh output (MADDPG);
+    `obs_norm`: a LayerNorm over the observation part only (`Config.feature_norm`)."""
 
     act_dim: int
     hidden: int = 256
     n_layers: int = 3
+    obs_norm: bool = False
 
     @nn.compact
     def __call__(self, obs, psi, guide_mask):
         batch = obs.shape[:-1]
+        obs = normalize_features(obs, self.obs_norm)
         mask = jnp.broadcast_to(jnp.asarray(guide_mask, obs.dtype), batch)
         psi = jnp.broadcast_to(psi, batch + psi.shape[-1:]).astype(obs.dtype)
         inputs = jnp.concatenate([obs, psi * mask[..., None], mask[..., None]], axis=-1)
@@ -81,7 +87,12 @@ def deterministic_policy(config: Config, act_dim: int) -> PolicyModel:
     is the MSE toward the reference action, mean over action dims: the deterministic counterpart of eq. 12
     (regress the policy onto the actions of B+, as self-imitation learning does); `ema_params` is unused.
     """
-    net = DeterministicNet(act_dim=act_dim, hidden=config.actor_hidden, n_layers=config.actor_layers)
+    net = DeterministicNet(
+        act_dim=act_dim,
+        hidden=config.actor_hidden,
+        n_layers=config.actor_layers,
+        obs_norm=config.feature_norm,
+    )
 
     def init(key, obs, psi, mask):
         return net.init(key, obs, psi, mask)["params"]
@@ -110,7 +121,12 @@ def diffusion_policy(config: Config, act_dim: int, sampler: str) -> PolicyModel:
     schedule = diffusion.VPSchedule(
         n_steps=config.diffusion_steps, beta_min=config.diffusion_beta_min, beta_max=config.diffusion_beta_max
     )
-    net = diffusion.NoiseNet(act_dim=act_dim, hidden=config.actor_hidden, n_layers=config.actor_layers)
+    net = diffusion.NoiseNet(
+        act_dim=act_dim,
+        hidden=config.actor_hidden,
+        n_layers=config.actor_layers,
+        obs_norm=config.feature_norm,
+    )
 
     def eps_fn(params, obs, psi, mask):
         return lambda x, t: net.apply({"params": params}, obs, x, psi, mask, t)

@@ -82,7 +82,7 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         )
     buffer = None
     if not on_policy:
-        buffer = make_replay_buffer(env, config.buffer_size, config.n_envs, config.history_len)
+        buffer = make_replay_buffer(env, config.buffer_size, config.n_envs, config.history_len, config.n_step)
     n_envs, h = config.n_envs, config.history_len
     scalar_info = sorted(
         k for k, v in jax.eval_shape(env.reset, jax.random.key(0))[1].info.items() if v.shape == ()
@@ -167,7 +167,8 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         sample_keys, update_keys = jnp.moveaxis(
             jax.vmap(jax.random.split)(jax.random.split(key, config.updates_per_step)), 1, 0
         )
-        batches = jax.vmap(lambda k: buffer.sample(state.buffer, k, config.batch_size))(sample_keys)
+        gamma = state.hparams.gamma
+        batches = jax.vmap(lambda k: buffer.sample(state.buffer, k, config.batch_size, gamma))(sample_keys)
 
         def one_update(learner, xs):
             batch, update_key = xs

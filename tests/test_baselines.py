@@ -23,9 +23,9 @@ from tests.toy_env import ToyEnv
 SMALL = dict(harl_hidden=(8, 8), mappo_hidden=(8,))
 
 
-def replay_batch(env, batch_size=32, steps=12, n_envs=2, history_len=2, seed=0):
+def replay_batch(env, batch_size=32, steps=12, n_envs=2, history_len=2, seed=0, n_step=1):
     """A Batch sampled from a replay buffer filled with random actions (jitted, so it stays cheap)."""
-    buffer = make_replay_buffer(env, 200, n_envs, history_len)
+    buffer = make_replay_buffer(env, 200, n_envs, history_len, n_step)
 
     @jax.jit
     def fill(key):
@@ -41,7 +41,7 @@ def replay_batch(env, batch_size=32, steps=12, n_envs=2, history_len=2, seed=0):
             return (buf, new_state, new_ts), None
 
         (buf, _, _), _ = jax.lax.scan(body, (buffer.init(), env_state, ts), jax.random.split(loop_key, steps))
-        return buffer.sample(buf, sample_key, batch_size)
+        return buffer.sample(buf, sample_key, batch_size, 0.99)
 
     return fill(jax.random.key(seed))
 
@@ -77,6 +77,8 @@ def hatd3_run():
         next_obs_history=scale(batch.next_obs_history),
         global_state=scale(batch.global_state),
         next_global_state=scale(batch.next_global_state),
+        nstep_obs_history=scale(batch.nstep_obs_history),
+        nstep_global_state=scale(batch.nstep_global_state),
     )
     update = jax.jit(algo.update)
     learners, metrics = [algo.init(jax.random.key(0), hp)], []
@@ -107,8 +109,10 @@ def test_hatd3_second_agent_sees_first_agents_updated_action(hatd3_run):
     env, config, hp, batch = (hatd3_run[k] for k in ("env", "config", "hp", "batch"))
     learner, out = hatd3_run["learners"][3], hatd3_run["learners"][4]
 
-    _, policy = hatd3.make_tanh_actor(config.harl_hidden, env.act_dim)
-    critic = TwinCritic(MLP(hidden=config.harl_hidden, out_dim=1, activation="relu"))
+    _, policy = hatd3.make_tanh_actor(config.harl_hidden, env.act_dim, config.feature_norm)
+    critic = TwinCritic(
+        MLP(hidden=config.harl_hidden, out_dim=1, activation="relu", input_norm=config.feature_norm)
+    )
     mask = jnp.asarray(env.action_mask)
     obs = jnp.swapaxes(batch.obs, 0, 1)
     take = lambda tree, i: jax.tree.map(lambda x: x[i], tree)
@@ -227,11 +231,12 @@ def test_temperature_loss_hand_values_and_direction():
 
 
 def test_soft_td_target_hand_values():
-    # min Q = [2, 1]; y_0 = 1 + 0.9 (2 - 0.5 * 1) = 2.35; y_1 is terminal: 1.
-    reward, terminal = jnp.array([1.0, 1.0]), jnp.array([False, True])
-    next_q, next_log_prob = jnp.array([[2.0, 5.0], [3.0, 1.0]]), jnp.array([1.0, 1.0])
-    y = hasac.soft_td_target(reward, terminal, next_q, next_log_prob, jnp.asarray(0.5), jnp.asarray(0.9))
-    np.testing.assert_allclose(y, [2.35, 1.0], rtol=1e-6)
+    # min Q = [2, 1]; y_0 = 1 + 0.9 (2 - 0.5 * 1) = 2.35; y_1 is terminal (discount 0): 1; y_2 is a 3-step
+    # target R = 2.75 with discount 0.5^3: 2.75 + 0.125 (4 - 0.5 * 2) = 3.125.
+    reward, discount = jnp.array([1.0, 1.0, 2.75]), jnp.array([0.9, 0.0, 0.125])
+    next_q, next_log_prob = jnp.array([[2.0, 5.0, 4.0], [3.0, 1.0, 6.0]]), jnp.array([1.0, 1.0, 2.0])
+    y = hasac.soft_td_target(reward, discount, next_q, next_log_prob, jnp.asarray(0.5))
+    np.testing.assert_allclose(y, [2.35, 1.0, 3.125], rtol=1e-6)
     np.testing.assert_allclose(
         float(hasac.soft_actor_loss(jnp.array([2.0, 4.0]), jnp.array([-1.0, 1.0]), 0.5)), -3.0
     )
@@ -243,7 +248,7 @@ def test_hasac_temperatures_move_and_target_entropy_uses_true_action_size():
     algo = hasac.make_hasac(config, env)
     hp = make_hparams(config)
     learner = algo.init(jax.random.key(0), hp)
-    np.testing.assert_allclose(np.exp(learner.log_alpha), [0.2, 0.2], rtol=1e-6)
+    np.testing.assert_allclose(np.exp(learner.log_alpha), [1.0, 1.0], rtol=1e-6)  # HARL: log alpha 0
     new, metrics = jax.jit(algo.update)(learner, replay_batch(env), jax.random.key(1), hp)
     assert changed(new.log_alpha, learner.log_alpha) and changed(
         new.critic_log_alpha, learner.critic_log_alpha

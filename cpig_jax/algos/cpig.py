@@ -61,7 +61,7 @@ def make_cpig(
     action_mask = jnp.asarray(env.action_mask)
     psi_dim = config.code_dim if use_intention else 0
     policy = policy or make_policy(config, act_dim)
-    critic = make_twin_critic(config.critic_hidden)
+    critic = make_twin_critic(config.critic_hidden, config.feature_norm)
     encoder = intention.HistoryEncoder(code_dim=config.code_dim, hidden=config.encoder_hidden)
     decoder = intention.StateDecoder(state_dim=env.state_dim, hidden=tuple(config.decoder_hidden))
     over_agents = lambda f, *axes: jax.vmap(f, in_axes=axes or 0)

@@ -1,15 +1,17 @@
 """HASAC (HARL; Liu et al., "Maximum Entropy Heterogeneous-Agent RL", ICLR 2024), centralised twin critic.
 
-One `update`: the soft twin critics regress onto r + gamma (1 - terminal) (min_j Q_target_j(s', a') -
-alpha_c sum_i log pi_i(a'_i | o'_i)), a' from the current policies; the agents' squashed-Gaussian policies
-are updated one after another in a fresh random order (`sequential.py`), each maximising
-min_j Q_j(s, a) - alpha_i log pi_i at the joint action where the agents updated before it already act with
-their new policies; each agent's temperature alpha_i is tuned towards the target entropy -|A_i| right after
-its policy step, and the critic's joint temperature alpha_c towards -sum_i |A_i| (HARL's two kinds of
-alpha); then the target critics move by polyak averaging.
-Choices (README.md, Algorithms): 1-step TD targets (HARL: n-step 10), alpha initialised to `hasac_alpha_init`
-(SPEC: 0.2; HARL's code starts log alpha at 0 when auto-tuning), no feature normalisation, no gradient
-clipping, the last observation of the history as input.
+One `update`: the soft twin critics regress onto HARL's n-step soft target R^(n) + gamma^m (1 - terminal)
+(min_j Q_target_j(s_{t+m}, a') - alpha_c sum_i log pi_i(a'_i | o_{i,t+m})), a' from the current policies
+(the buffer's `nstep_*` fields, `Config.n_step`; m = n unless t's episode ends sooner); the agents'
+squashed-Gaussian policies are updated one after another in a fresh random order (`sequential.py`), each
+maximising min_j Q_j(s, a) - alpha_i log pi_i at the joint action where the agents updated before it already
+act with their new policies; each agent's temperature alpha_i is tuned towards the target entropy -|A_i|
+right after its policy step, and the critic's joint temperature alpha_c towards -sum_i |A_i| (HARL's two
+kinds of alpha); then the target critics move by polyak averaging.
+Alpha starts at `hasac_alpha_init` = 1 (HARL's code starts log alpha at 0 when auto-tuning).
+Choices (README.md, Algorithms): a LayerNorm over the actor's and the critics' raw input features
+(`Config.feature_norm`; HARL's off-policy PlainMLP nets have none), no gradient clipping, the last
+observation of the history as input.
 """
 
 from __future__ import annotations
@@ -23,10 +25,10 @@ from flax import struct
 
 from cpig_jax import losses
 from cpig_jax.algos.base import Algorithm, adam
+from cpig_jax.algos.hatd3 import make_harl_critic
 from cpig_jax.algos.sequential import random_order, sequential_update
 from cpig_jax.buffer import Batch
 from cpig_jax.config import Config, HParams
-from cpig_jax.critics import TwinCritic
 from cpig_jax.nn import MLP
 from cpig_jax.policies import tree_ema
 from envs.core import MultiAgentEnv
@@ -68,14 +70,15 @@ def squashed_gaussian_sample(mean: jax.Array, log_std: jax.Array, noise: jax.Arr
 
 
 def soft_td_target(
-    reward: jax.Array, terminal: jax.Array, next_q: jax.Array, next_log_prob: jax.Array, alpha: jax.Array,
-    gamma: jax.Array,
+    nstep_reward: jax.Array, nstep_discount: jax.Array, next_q: jax.Array, next_log_prob: jax.Array,
+    alpha: jax.Array,
 ) -> jax.Array:  # fmt: skip
-    """Soft clipped double-Q target (SAC eq. 3 / HARL soft twin critic):
-    y = r + gamma (1 - terminal) (min_j Q_target_j(s', a') - alpha sum_i log pi_i(a'_i | o'_i)).
+    """Soft clipped double-Q n-step target (SAC eq. 3 / HARL soft twin critic):
+    y = R^(n) + discount (min_j Q_target_j(s_{t+m}, a') - alpha sum_i log pi_i(a'_i | o_{i,t+m})), with
+    discount = gamma^m (0 if terminated within the m steps); n = 1: r + gamma (1 - terminal) (...).
     `next_q`: [2, B]; `next_log_prob`: [B], the joint log-prob (sum over agents)."""
     soft_value = jnp.min(next_q, axis=0) - alpha * next_log_prob
-    return reward + gamma * (1.0 - terminal.astype(reward.dtype)) * soft_value
+    return nstep_reward + nstep_discount * soft_value
 
 
 def soft_actor_loss(q: jax.Array, log_prob: jax.Array, alpha: jax.Array) -> jax.Array:
@@ -91,9 +94,11 @@ def temperature_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: 
     return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
 
 
-def make_gaussian_actor(hidden: tuple[int, ...], act_dim: int, log_std_min: float, log_std_max: float):
+def make_gaussian_actor(
+    hidden: tuple[int, ...], act_dim: int, log_std_min: float, log_std_max: float, feature_norm: bool = False
+):
     """HARL's squashed Gaussian policy: an MLP (ReLU) giving mean and log-std (clipped). -> (init, apply)."""
-    net = MLP(hidden=tuple(hidden), out_dim=2 * act_dim, activation="relu")
+    net = MLP(hidden=tuple(hidden), out_dim=2 * act_dim, activation="relu", input_norm=feature_norm)
 
     def apply(params, obs):
         mean, log_std = jnp.split(net.apply(params, obs), 2, axis=-1)
@@ -108,9 +113,9 @@ def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
     target_entropy = -jnp.asarray(env.act_sizes, jnp.float32)  # -|A_i|: the agent's TRUE action size
     joint_target_entropy = -float(sum(env.act_sizes))
     actor_init, gaussian = make_gaussian_actor(
-        config.harl_hidden, act_dim, config.hasac_log_std_min, config.hasac_log_std_max
+        config.harl_hidden, act_dim, config.hasac_log_std_min, config.hasac_log_std_max, config.feature_norm
     )
-    critic = TwinCritic(MLP(hidden=tuple(config.harl_hidden), out_dim=1, activation="relu"))
+    critic = make_harl_critic(config)
     alpha_tx = optax.adam(config.hasac_alpha_lr)
 
     def sample(params, obs, mask, key):
@@ -153,13 +158,14 @@ def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
         return jnp.tanh(mean) * action_mask  # deterministic evaluation: the mode's squashed mean
 
     def update_critic(learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams):
-        next_actions, next_log_prob = sample_all(learner.actor, jnp.swapaxes(batch.next_obs, 0, 1), key)
+        next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
+        next_actions, next_log_prob = sample_all(learner.actor, next_obs, key)
         next_q = critic.apply(
-            learner.critic_target, batch.next_global_state, jnp.swapaxes(next_actions, 0, 1)
+            learner.critic_target, batch.nstep_global_state, jnp.swapaxes(next_actions, 0, 1)
         )
         alpha_c = jnp.exp(learner.critic_log_alpha)
         target = soft_td_target(
-            batch.reward, batch.terminal, next_q, jnp.sum(next_log_prob, 0), alpha_c, hp.gamma
+            batch.nstep_reward, batch.nstep_discount, next_q, jnp.sum(next_log_prob, 0), alpha_c
         )
         loss_fn = lambda p: losses.critic_loss(critic.apply(p, batch.global_state, batch.actions), target)
         loss, grads = jax.value_and_grad(loss_fn)(learner.critic)

@@ -5,9 +5,11 @@ One `update`: the twin critics regress onto the clipped double-Q target with tar
 updated one after another in a fresh random order (`sequential.py`), each maximising Q1 at the joint
 action where the agents updated before it already use their new policies; then the target actors and
 critics move by polyak averaging (HARL updates the targets only on actor steps, as TD3 does).
-Choices (documented in README.md, Algorithms): 1-step TD targets (HARL uses n-step 5-10 on MAMuJoCo), no input
-feature normalisation, no gradient clipping (HARL clips none off-policy), the last observation of the
-history as input.
+The critic target is HARL's n-step one, y = R^(n) + gamma^m (1 - terminal) min_j Q_target_j(s_{t+m}, a'),
+from the buffer's `nstep_*` fields (`Config.n_step`; m = n unless t's episode ends sooner).
+Choices (documented in README.md, Algorithms): a LayerNorm over the actor's and the critics' raw input
+features (`Config.feature_norm`; HARL's off-policy PlainMLP nets have none), no gradient clipping (HARL
+clips none off-policy), the last observation of the history as input.
 """
 
 from __future__ import annotations
@@ -63,17 +65,31 @@ def deterministic_actor_loss(q1: jax.Array) -> jax.Array:
     return -jnp.mean(q1)
 
 
-def make_tanh_actor(hidden: tuple[int, ...], act_dim: int):
+def nstep_td_target(nstep_reward: jax.Array, nstep_discount: jax.Array, next_q: jax.Array) -> jax.Array:
+    """HARL's n-step clipped double-Q target: y = R^(n) + discount * min_j Q_target_j(s_{t+m}, a'), with
+    discount = gamma^m (0 if terminated within the m steps) from the buffer. `next_q`: [2, B]. With n = 1
+    (R = r, discount = gamma (1 - terminal)) it is `losses.td_target` exactly."""
+    return nstep_reward + nstep_discount * jnp.min(next_q, axis=0)
+
+
+def make_tanh_actor(hidden: tuple[int, ...], act_dim: int, feature_norm: bool = False):
     """HARL's deterministic policy: an MLP (ReLU) with a tanh output, actions in [-1, 1]. -> (init, apply)."""
-    net = MLP(hidden=tuple(hidden), out_dim=act_dim, activation="relu")
+    net = MLP(hidden=tuple(hidden), out_dim=act_dim, activation="relu", input_norm=feature_norm)
     return net.init, lambda params, obs: jnp.tanh(net.apply(params, obs))
+
+
+def make_harl_critic(config: Config) -> TwinCritic:
+    """HARL's twin centralised critics on [state, joint action]: MLPs (ReLU) of widths `harl_hidden`."""
+    return TwinCritic(
+        MLP(hidden=tuple(config.harl_hidden), out_dim=1, activation="relu", input_norm=config.feature_norm)
+    )
 
 
 def make_hatd3(config: Config, env: MultiAgentEnv) -> Algorithm:
     n_agents, obs_dim, act_dim = env.n_agents, env.obs_dim, env.act_dim
     action_mask = jnp.asarray(env.action_mask)
-    actor_init, policy = make_tanh_actor(config.harl_hidden, act_dim)
-    critic = TwinCritic(MLP(hidden=tuple(config.harl_hidden), out_dim=1, activation="relu"))
+    actor_init, policy = make_tanh_actor(config.harl_hidden, act_dim, config.feature_norm)
+    critic = make_harl_critic(config)
     all_policies = jax.vmap(policy)  # stacked params, [n_agents, ..., obs_dim] -> [n_agents, ..., act_dim]
 
     def init(key: jax.Array, hp: HParams) -> HATD3Learner:
@@ -103,15 +119,15 @@ def make_hatd3(config: Config, env: MultiAgentEnv) -> Algorithm:
         return jnp.clip(actions, -1.0, 1.0) * action_mask
 
     def update_critic(learner: HATD3Learner, batch: Batch, key: jax.Array, hp: HParams):
-        next_obs = jnp.swapaxes(batch.next_obs, 0, 1)  # [n_agents, B, obs_dim]
+        next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
         next_actions = all_policies(learner.actor_target, next_obs)
         noise = jax.random.normal(key, next_actions.shape)
         next_actions = smoothed_target_actions(
             next_actions, noise, config.hatd3_policy_noise, config.hatd3_noise_clip
         )
         next_actions = jnp.swapaxes(next_actions * action_mask[:, None], 0, 1)
-        next_q = critic.apply(learner.critic_target, batch.next_global_state, next_actions)
-        target = losses.td_target(batch.reward, batch.terminal, next_q, hp.gamma)
+        next_q = critic.apply(learner.critic_target, batch.nstep_global_state, next_actions)
+        target = nstep_td_target(batch.nstep_reward, batch.nstep_discount, next_q)
         loss_fn = lambda p: losses.critic_loss(critic.apply(p, batch.global_state, batch.actions), target)
         loss, grads = jax.value_and_grad(loss_fn)(learner.critic)
         updates, opt = adam(hp.critic_lr, NO_CLIP).update(grads, learner.critic_opt, learner.critic)
