@@ -244,7 +244,8 @@ def load_config_file(path: str) -> dict[str, Any]:
 
 
 def resolve(flags: dict[str, Any], sets: list[str], sweeps: list[str], config_file: str | None) -> RunSpec:
-    """The run's spec. Precedence, lowest first: paper settings for the env, --config, flags, --set.
+    """The run's spec. Precedence, lowest first: paper settings for the env and the algo (`paper_config`),
+    --config, flags, --set.
 
     `flags` maps FLAG_FIELDS names (and "env", "reward") to the values given on the command line; a field
     given both by a flag and by --set is an error rather than a silent choice.
@@ -274,7 +275,9 @@ def resolve(flags: dict[str, Any], sets: list[str], sweeps: list[str], config_fi
     if env is None:
         raise ConfigError("--env: required (or env in --config / --set); see --help for the registered envs")
     reward = overrides.get("reward", (None, "dense"))[1]
-    base = paper_config(coerce(env, str, "env"), coerce(reward, str, "reward"))
+    algo = overrides.get("algo", (None, None))[1]
+    algo_changes = {} if algo is None else {"algo": coerce(algo, str, "algo")}  # the baseline's own defaults
+    base = paper_config(coerce(env, str, "env"), coerce(reward, str, "reward"), **algo_changes)
     types_ = field_types()
     changes = {key: coerce(raw, types_[key], key) for key, (_, raw) in overrides.items()}
     config = round_total_steps(base.replace(**changes))

@@ -12,9 +12,9 @@ from scipy.stats import norm
 
 from cpig_jax.algos import hasac, hatd3, mappo
 from cpig_jax.algos.base import adam
-from cpig_jax.algos.sequential import random_order, sequential_update
+from cpig_jax.algos.sequential import random_order, sequential_update, take_agent
 from cpig_jax.buffer import make_replay_buffer
-from cpig_jax.config import Config, ConfigError, make_hparams, validate
+from cpig_jax.config import Config, ConfigError, make_hparams, paper_config, validate
 from cpig_jax.critics import TwinCritic
 from cpig_jax.nn import MLP
 from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
@@ -360,3 +360,79 @@ def test_on_policy_chunk_collects_rollouts_without_buffer_and_vmaps_over_seeds()
     pick = lambda tree, i: jax.tree.map(lambda x: x[i], tree)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5),
                  pick(state.learner.actor, 1), pick(swapped.learner.actor, 0))  # fmt: skip
+
+
+# ---------------------------------------------------------------- n-step targets and HARL's settings
+
+
+def test_hatd3_critic_loss_uses_the_nstep_target_hand_formula():
+    """y = R^(n) + discount * min_j Q_target_j(s_{t+m}, mu'(o_{t+m})) (no smoothing noise here), and the
+    critic loss is sum_j mean((Q_j(s, a) - y)^2): redone by hand from the batch's n-step fields."""
+    env = ToyEnv()
+    config = Config(algo="hatd3", n_step=3, hatd3_policy_noise=0.0, **SMALL)
+    algo, hp = hatd3.make_hatd3(config, env), make_hparams(config)
+    batch = replay_batch(env, n_step=3)
+    discount = np.asarray(batch.nstep_discount)
+    assert np.any(np.isclose(discount, 0.99**3)) and np.any(discount == 0.0), "3-step and terminated rows"
+    scale = lambda x: x / 100.0
+    batch = batch.replace(
+        global_state=scale(batch.global_state),
+        nstep_obs_history=scale(batch.nstep_obs_history),
+        nstep_global_state=scale(batch.nstep_global_state),
+    )
+    learner = algo.init(jax.random.key(0), hp)
+    _, metrics = jax.jit(algo.update)(learner, batch, jax.random.key(1), hp)
+
+    _, policy = hatd3.make_tanh_actor(config.harl_hidden, env.act_dim, config.feature_norm)
+    critic, mask = hatd3.make_harl_critic(config), jnp.asarray(env.action_mask)
+    next_obs = batch.nstep_obs_history[:, :, -1]  # [B, n_agents, obs_dim]
+    next_actions = jnp.stack(
+        [policy(take_agent(learner.actor_target, i), next_obs[:, i]) * mask[i] for i in range(2)],
+        axis=1,
+    )
+    next_q = np.asarray(critic.apply(learner.critic_target, batch.nstep_global_state, next_actions))
+    target = np.asarray(batch.nstep_reward) + discount * next_q.min(axis=0)
+    q = np.asarray(critic.apply(learner.critic, batch.global_state, batch.actions))
+    hand_loss = np.sum(np.mean((q - target[None]) ** 2, axis=-1))
+    np.testing.assert_allclose(float(metrics["critic_loss"]), hand_loss, rtol=1e-5)
+    one_step = np.asarray(batch.reward) + 0.99 * (1 - np.asarray(batch.terminal)) * next_q.min(axis=0)
+    assert not np.isclose(np.sum(np.mean((q - one_step[None]) ** 2, axis=-1)), hand_loss)
+
+
+def test_nstep_td_target_hand_values():
+    # min Q = [2, 1, 4]: y = 2.75 + 0.125 * 2, 5 + 0.25 * 1, 3 + 0 * 4.
+    next_q = jnp.array([[2.0, 5.0, 4.0], [3.0, 1.0, 6.0]])
+    y = hatd3.nstep_td_target(jnp.array([2.75, 5.0, 3.0]), jnp.array([0.125, 0.25, 0.0]), next_q)
+    np.testing.assert_allclose(y, [3.0, 5.25, 3.0])
+
+
+def test_n_step_validation():
+    with pytest.raises(ConfigError, match="n_step=3: only hatd3, hasac use n-step; algo=cpig needs 1"):
+        validate(Config(algo="cpig", n_step=3))
+    with pytest.raises(ConfigError, match="n_step=0: must be an integer >= 1"):
+        validate(Config(algo="hatd3", n_step=0))
+    with pytest.raises(ConfigError, match="n_step=100: must be < the buffer's steps per env"):
+        validate(Config(algo="hatd3", n_step=100, buffer_size=1000, n_envs=10, warmup_steps=256))
+
+
+@pytest.mark.parametrize(
+    "env, algo, want",
+    [
+        (
+            "hopper_3x1",
+            "hatd3",
+            dict(n_step=5, n_envs=10, actor_lr=5e-4, critic_lr=1e-3, harl_hidden=(256, 256)),
+        ),
+        ("halfcheetah_2x3", "hatd3", dict(n_step=10, n_envs=10, batch_size=1000, exploration_noise=0.1)),
+        ("halfcheetah_6x1", "hatd3", dict(n_step=10, n_envs=10, tau=0.005)),
+        ("navigation", "hatd3", dict(n_step=1, n_envs=20, harl_hidden=(128, 128))),
+        ("halfcheetah_2x3", "hasac", dict(n_step=10, n_envs=20, actor_lr=1e-3, critic_lr=1e-3)),
+        ("reference", "hasac", dict(n_step=20, n_envs=20, actor_lr=5e-4, critic_lr=5e-4)),
+        ("hopper_3x1", "cpig", dict(n_step=1, feature_norm=True)),
+    ],
+)
+def test_paper_config_applies_harl_family_then_task_settings(env, algo, want):
+    config = validate(paper_config(env, algo=algo))
+    assert {k: getattr(config, k) for k in want} == want
+    assert config.hasac_alpha_init == 1.0  # HARL: log alpha starts at 0
+    assert paper_config(env, algo=algo, n_step=1).n_step == 1  # explicit changes win
