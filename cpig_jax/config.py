@@ -55,7 +55,7 @@ class Config:
     actor_hidden: int = 256  # F_theta width (3-layer MLP, Mish)
     actor_layers: int = 3
     critic_hidden: tuple[int, ...] = (256, 256, 256)  # twin critic MLP (Mish)
-    feature_norm: bool = True  # LayerNorm over the raw observation / critic input of off-policy nets (choice)
+    feature_norm: bool = False  # LayerNorm over raw observation / critic inputs of off-policy nets (README)
     code_dim: int = 128  # m, intention code size
     n_codes: int = 5  # K, codebook size
     encoder_hidden: int = 128

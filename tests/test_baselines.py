@@ -428,7 +428,7 @@ def test_n_step_validation():
         ("navigation", "hatd3", dict(n_step=1, n_envs=20, harl_hidden=(128, 128))),
         ("halfcheetah_2x3", "hasac", dict(n_step=10, n_envs=20, actor_lr=1e-3, critic_lr=1e-3)),
         ("reference", "hasac", dict(n_step=20, n_envs=20, actor_lr=5e-4, critic_lr=5e-4)),
-        ("hopper_3x1", "cpig", dict(n_step=1, feature_norm=True)),
+        ("hopper_3x1", "cpig", dict(n_step=1, feature_norm=False)),
     ],
 )
 def test_paper_config_applies_harl_family_then_task_settings(env, algo, want):

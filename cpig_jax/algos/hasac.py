@@ -9,8 +9,8 @@ act with their new policies; each agent's temperature alpha_i is tuned towards t
 right after its policy step, and the critic's joint temperature alpha_c towards -sum_i |A_i| (HARL's two
 kinds of alpha); then the target critics move by polyak averaging.
 Alpha starts at `hasac_alpha_init` = 1 (HARL's code starts log alpha at 0 when auto-tuning).
-Choices (README.md, Algorithms): a LayerNorm over the actor's and the critics' raw input features
-(`Config.feature_norm`; HARL's off-policy PlainMLP nets have none), no gradient clipping, the last
+Choices (README.md, Algorithms): no LayerNorm over the raw input features by default
+(`Config.feature_norm` adds one; HARL's off-policy PlainMLP nets have none), no gradient clipping, the last
 observation of the history as input.
 """
 
