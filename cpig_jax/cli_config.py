@@ -244,7 +244,8 @@ def load_config_file(path: str) -> dict[str, Any]:
 
 
 def resolve(flags: dict[str, Any], sets: list[str], sweeps: list[str], config_file: str | None) -> RunSpec:
-    """The run's spec. Precedence, lowest first: paper settings for the env, --config, flags, --set.
+    """The run's spec. Precedence, lowest first: paper settings for the env and the algo (`paper_config`),
+    --config, flags, --set.
 
     `flags` maps FLAG_FIELDS names (and "env", "reward") to the values given on the command line; a field
     given both by a flag and by --set is an error rather than a silent choice.

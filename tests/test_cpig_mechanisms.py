@@ -63,7 +63,7 @@ def warmup_batch(env_name: str, reward: str, seed: int = 0, steps: int = 25):
             return (buf, env_state, next_ts), None
 
         (buf, _, _), _ = jax.lax.scan(step, (buffer.init(), env_state, ts), jax.random.split(key, steps))
-        return buf, buffer.sample(buf, jax.random.key(3), config.batch_size)
+        return buf, buffer.sample(buf, jax.random.key(3), config.batch_size, gamma)
 
     buf, batch = fill(jax.random.key(seed))
     return config, env, buf, batch

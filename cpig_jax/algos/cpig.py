@@ -63,7 +63,7 @@ def make_cpig(
     action_mask = jnp.asarray(env.action_mask)
     psi_dim = config.code_dim if use_intention else 0
     policy = policy or make_policy(config, act_dim)
-    critic = critic or make_twin_critic(config.critic_hidden)
+    critic = critic or make_twin_critic(config.critic_hidden, config.feature_norm)
     # Action selection among candidates needs samples that differ: a deterministic policy takes one.
     n_eval, n_train = (config.eval_candidates, config.train_candidates) if policy.stochastic else (1, 1)
     encoder = intention.HistoryEncoder(code_dim=config.code_dim, hidden=config.encoder_hidden)
