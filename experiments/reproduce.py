@@ -47,7 +47,10 @@ TABLES = ("table1", "ablation", "reacher")
 MPE_TASKS = ("navigation", "reference")
 SMALL_FILES = ("metrics.csv", "summary.json", "config.json", "curve.png", "log.txt", "cell.json")
 # Cells that are not one algo with its defaults: label -> (algo, extra run flags).
-VARIANTS = {"cpig_mask_sweep": ("cpig", ["--sweep", "mask_keep_prob=0.2,0.8"])}
+VARIANTS = {
+    "cpig_mask_sweep": ("cpig", ["--sweep", "mask_keep_prob=0.2,0.8"]),  # the paper's two readings (SPEC 1.4)
+    "cpig_train_select": ("cpig", ["--set", "train_candidates=50"]),  # critic selection while exploring too
+}
 DEFAULT_CELL_S = 60.0  # with --budget-s: a cell's expected time until one has finished (startup + compile)
 DEFAULT_GRACE_S = 60.0  # with --budget-s: running cells get SIGTERM this long before the budget ends
 # Tiny networks and loop for the CPU tests (as tests/test_cli.py's TINY).

@@ -30,7 +30,7 @@ TABLE1_ALGOS = ("cpig", "hatd3", "hasac", "mappo")
 # The paper's claim (abstract / Table I text): CPIG's average over the six sparse tasks, 291.9, is about
 # 20% above the best baseline's (HASAC, 244.3). Checked against TABLE1 in `paper_average_check`.
 PAPER_AVERAGE_CLAIM = {"cpig": 291.9, "hasac": 244.3, "gap": 0.20}
-ABLATION_ALGOS = ("cpig", "cpig_wo_cp", "cpig_wo_ig", "cpig_wo_sr", "cpig_mask_sweep")
+ABLATION_ALGOS = ("cpig", "cpig_wo_cp", "cpig_wo_ig", "cpig_wo_sr", "cpig_mask_sweep", "cpig_train_select")
 # SPEC section 5: CPIG covers 83% of the four targets during exploration vs 62% for HASAC.
 REACHER_COVERAGE = {"cpig": 0.83, "hasac": 0.62}
 # MPE team reward is the MEAN over agents here (SPEC 3); a sum-over-agents convention multiplies by these.
