@@ -83,6 +83,7 @@ HEAVY_FIRST = [
     "test_bench_time.py",  # ~130 s, subprocess
     "test_mamujoco_env.py",  # ~130 s, MJX compiles
     "test_learning.py",  # ~120 s
+    "test_cpig_mechanisms.py",  # ~100-150 s, three learners trained on fixed batches
     "test_cli.py",  # ~110 s, subprocesses
     "test_multihost.py",  # ~100 s, 2 worker processes + the reference
     "test_reproduce.py",  # ~200 s (loaded machine): two cells side by side as subprocesses, stopped, resumed
