@@ -103,3 +103,32 @@ def test_push_history_restarts_on_new_episode():
     np.testing.assert_array_equal(kept[0, 0], [[4, 5, 6, 7], [8, 9, 10, 11], [-1, -1, -1, -1]])
     fresh = push_history(hist, obs, jnp.array([True]))
     np.testing.assert_array_equal(fresh[0, 0], [[0, 0, 0, 0], [0, 0, 0, 0], [-1, -1, -1, -1]])
+
+
+def test_a_training_chunk_compiles_once_per_program():
+    """Brax's re-trace check with chex: the env's step is traced a fixed number of times by the first warm-up
+    and learning chunks (its call sites in the training step and the evaluation), and never again, for
+    later chunks, other seeds or another sweep point of the same program. A retrace (a dtype or structure
+    that drifts between chunks, a Python value baked in) would recompile every chunk."""
+    import chex
+
+    class CountedToy(ToyEnv):
+        pass
+
+    traces = {"n": 0}
+
+    def counting_step(self, state, actions):
+        traces["n"] += 1
+        return ToyEnv.step_state(self, state, actions)
+
+    # 4 = 2 call sites (training step, evaluation step) x 2 programs (warm-up, learning), measured.
+    CountedToy.step_state = chex.assert_max_traces(counting_step, n=4)
+    trainer = make_trainer(Config(**TINY), CountedToy(episode_length=5))
+    config = trainer.config
+    state, _ = run_chunks(trainer, [0, 1], [make_hparams(config)] * 2, (False, True))
+    assert traces["n"] == 4
+    for _ in range(2):
+        state, _ = trainer.train_chunk_batch(state, True)
+    other = trainer.init_batch(seed_keys([5, 6]), stack_hparams([make_hparams(config, actor_lr=1e-3)] * 2))
+    trainer.train_chunk_batch(trainer.train_chunk_batch(other, False)[0], True)
+    assert traces["n"] == 4  # chex raises first if a fifth trace happens
