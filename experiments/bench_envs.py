@@ -31,7 +31,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import envs
+if __package__ in (None, ""):  # run as a file: import this checkout's `envs`, `cpig_jax`, `experiments`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import envs  # noqa: E402
 
 SMOKE_BATCHES = (2,)
 SMOKE_STEPS = 5
@@ -113,9 +116,6 @@ def mpe2_row(name: str, n_steps: int, repeats: int) -> Row:
 
 def extra_rows(**kwargs) -> list[Row]:
     """Rows from other env families' benchmark modules (absent modules are skipped)."""
-    root = str(Path(__file__).resolve().parents[1])
-    if root not in sys.path:  # run as a script: make `experiments.*` importable
-        sys.path.insert(0, root)
     try:
         from experiments.bench_envs_mjx import mjx_rows
     except ImportError:

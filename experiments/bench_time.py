@@ -39,10 +39,13 @@ from pathlib import Path
 
 import jax
 
-import envs
-from cpig_jax.config import make_hparams, paper_config, validate
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
-from experiments.bench_train import SMOKE, time_training, warmed_up
+if __package__ in (None, ""):  # run as a file: import this checkout's `envs`, `cpig_jax`, `experiments`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import envs  # noqa: E402
+from cpig_jax.config import make_hparams, paper_config, validate  # noqa: E402
+from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams  # noqa: E402
+from experiments.bench_train import SMOKE, time_training, warmed_up  # noqa: E402
 
 PAPER_MS = {  # Table II, RTX A6000: ms per training iteration
     "navigation": {"hatd3": 21, "cpig": 48, "cpig_dm": 316, "cpig_dpm": 166},

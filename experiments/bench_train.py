@@ -29,10 +29,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import envs
-from cpig_jax.algos import make_algorithm
-from cpig_jax.config import ALGOS, Config, make_hparams, paper_config, validate
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+if __package__ in (None, ""):  # run as a file: import this checkout's `envs`, `cpig_jax`, `experiments`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import envs  # noqa: E402
+from cpig_jax.algos import make_algorithm  # noqa: E402
+from cpig_jax.config import ALGOS, Config, make_hparams, paper_config, validate  # noqa: E402
+from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams  # noqa: E402
 
 SMOKE = dict(
     actor_hidden=16,

@@ -23,12 +23,16 @@ import os
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import jax
 
-from cpig_jax.config import validate
-from experiments.bench_time import iteration_config
-from experiments.bench_train import warmed_up
+if __package__ in (None, ""):  # run as a file: import this checkout's `envs`, `cpig_jax`, `experiments`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cpig_jax.config import validate  # noqa: E402
+from experiments.bench_time import iteration_config  # noqa: E402
+from experiments.bench_train import warmed_up  # noqa: E402
 
 
 def summarise(trace_file: str, n_iters: int, top: int) -> list[str]:

@@ -26,7 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cpig_jax import run as run_cli
+if __package__ in (None, ""):  # run as a file: import this checkout's `envs`, `cpig_jax`, `experiments`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cpig_jax import run as run_cli  # noqa: E402
 
 # SPEC section 5, Table I (sparse rewards, 5 seeds): algo -> final return.
 TABLE1 = {
