@@ -79,8 +79,9 @@ def test_humanoid_agents_see_their_body_and_kinematic_neighbours():
         ("reacher4_2x1", {"touch_radius": 0.0}, "touch_radius=0.0"),
         ("reacher4_2x1", {"target_radius": 0.5}, r"target_radius=0.5 must be a number in \(0.0, 0.21\]"),
         ("reacher4_2x1", {"colour": "red"}, "unknown option"),
-        ("halfcheetah_2x3", {"solver_iterations": 0}, "solver_iterations=0 must be an integer >= 1"),
-        ("humanoid_17x1", {"ls_iterations": 2.5}, "ls_iterations=2.5 must be an integer >= 1"),
+        ("halfcheetah_2x3", {"solver_iterations": -1}, "solver_iterations=-1 must be an integer >= 0"),
+        ("humanoid_17x1", {"ls_iterations": 2.5}, "ls_iterations=2.5 must be an integer >= 0"),
+        ("hopper_3x1", {"solver_iterations": None}, "solver_iterations=None must be an integer >= 0"),
     ],
 )
 def test_options_are_validated_eagerly(name, options, match):
@@ -94,7 +95,7 @@ def test_solver_options_reach_the_mj_model_and_the_mjx_model(name):
     capped = envs.make(name, solver_iterations=3, ls_iterations=2)
     for m in (capped.mj_model.opt, capped.model.opt):
         assert (m.iterations, m.ls_iterations) == (3, 2)
-    # None keeps the asset's values (humanoid's asset sets 8 iterations; MuJoCo's defaults are 100 / 50).
+    # 0 (ASSET_SOLVER) keeps the asset's values (humanoid's asset sets 8 iterations; MuJoCo's: 100 / 50).
     expected = (8, 50) if name == "humanoid_17x1" else (100, 50)
     assert (default.model.opt.iterations, default.model.opt.ls_iterations) == expected
 

@@ -73,10 +73,13 @@ def check_interval(env: str, option: str, value) -> tuple[float, float]:
     return low, high
 
 
-def check_solver(env: str, solver_iterations, ls_iterations) -> tuple[int | None, int | None]:
-    """The two solver options: None keeps the asset's value, else an integer >= 1."""
+ASSET_SOLVER = 0  # solver_iterations / ls_iterations value that keeps the asset's own setting
+
+
+def check_solver(env: str, solver_iterations, ls_iterations) -> tuple[int, int]:
+    """The two solver caps: an integer >= 1, or ASSET_SOLVER (0) to keep the asset's value."""
     return tuple(
-        None if value is None else check_int(env, option, value)
+        check_int(env, option, value, low=ASSET_SOLVER)
         for option, value in (("solver_iterations", solver_iterations), ("ls_iterations", ls_iterations))
     )
 
@@ -84,24 +87,25 @@ def check_solver(env: str, solver_iterations, ls_iterations) -> tuple[int | None
 def load_model(
     file_name: str,
     timestep: float,
-    solver_iterations: int | None = None,
-    ls_iterations: int | None = None,
+    solver_iterations: int = ASSET_SOLVER,
+    ls_iterations: int = ASSET_SOLVER,
 ) -> mujoco.MjModel:
     """Compile a shipped asset and check its timestep against the one the task is defined with.
 
-    `solver_iterations` / `ls_iterations` (None: the asset's, MuJoCo's defaults 100 / 50 unless the asset sets
-    them) overwrite `opt.iterations` / `opt.ls_iterations` of the MjModel before MJX sees it, so the C
-    reference stepping of the same MjModel uses them too. MJX runs the solver as a `while_loop` (vmapped envs
-    stop together) and each iteration's line search as a scan of `ls_iterations` steps, so at small batch,
-    where a step is a chain of small kernels, the caps set its cost (BENCHMARKS.md); Brax's MJX assets use
-    4 (HalfCheetah) and 1 / 4 (Humanoid).
+    `solver_iterations` / `ls_iterations` (ASSET_SOLVER = 0: the asset's, MuJoCo's defaults 100 / 50 unless
+    the asset sets them) overwrite `opt.iterations` / `opt.ls_iterations` of the MjModel before MJX sees it,
+    so the C reference stepping of the same MjModel uses them too. MJX runs the solver as a `while_loop`
+    (vmapped envs stop together) and each iteration's line search as a scan of `ls_iterations` steps, so at
+    small batch, where a step is a chain of small kernels, the caps set its cost (BENCHMARKS.md). Each task's
+    defaults are the cheapest caps that keep it within the parity tests' bounds of C stepping with the
+    asset's own solver (envs/mamujoco/README.md, "Solver options").
     """
     model = mujoco.MjModel.from_xml_path(os.path.join(ASSET_DIR, file_name))
     if not math.isclose(model.opt.timestep, timestep, rel_tol=1e-9):
         raise ValueError(f"{file_name}: timestep {model.opt.timestep} != expected {timestep}")
-    if solver_iterations is not None:
+    if solver_iterations != ASSET_SOLVER:
         model.opt.iterations = solver_iterations
-    if ls_iterations is not None:
+    if ls_iterations != ASSET_SOLVER:
         model.opt.ls_iterations = ls_iterations
     return model
 

@@ -190,8 +190,8 @@ class HalfCheetah(Locomotion):
         forward_reward_weight: float = 1.0,
         ctrl_cost_weight: float = 0.1,
         reset_noise_scale: float = 0.1,
-        solver_iterations: int | None = None,
-        ls_iterations: int | None = None,
+        solver_iterations: int = base.ASSET_SOLVER,
+        ls_iterations: int = base.ASSET_SOLVER,
     ):
         self.reward_type = base.check_reward(self.name, reward)
         episode_length = base.check_int(self.name, "episode_length", episode_length)
@@ -263,8 +263,8 @@ class Hopper3x1(Locomotion):
         healthy_z_range: tuple[float, float] = (0.7, math.inf),
         healthy_angle_range: tuple[float, float] = (-0.2, 0.2),
         reset_noise_scale: float = 5e-3,
-        solver_iterations: int | None = None,
-        ls_iterations: int | None = None,
+        solver_iterations: int = base.ASSET_SOLVER,
+        ls_iterations: int = base.ASSET_SOLVER,
     ):
         n = self.name
         self.reward_type = base.check_reward(n, reward)
@@ -382,8 +382,8 @@ class Humanoid17x1(Locomotion):
         terminate_when_unhealthy: bool = True,
         healthy_z_range: tuple[float, float] = (1.0, 2.0),
         reset_noise_scale: float = 1e-2,
-        solver_iterations: int | None = None,
-        ls_iterations: int | None = None,
+        solver_iterations: int = base.ASSET_SOLVER,
+        ls_iterations: int = base.ASSET_SOLVER,
     ):
         n = self.name
         self.reward_type = base.check_reward(n, reward)

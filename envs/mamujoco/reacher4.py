@@ -51,8 +51,8 @@ class Reacher4x2x1(base.MJXEnv):
         coverage_bonus: float = 50.0,
         ctrl_cost_weight: float = 1.0,
         reset_noise_scale: float = 0.1,
-        solver_iterations: int | None = None,
-        ls_iterations: int | None = None,
+        solver_iterations: int = base.ASSET_SOLVER,
+        ls_iterations: int = base.ASSET_SOLVER,
     ):
         n = self.name
         self.reward_type = base.check_reward(n, reward)
