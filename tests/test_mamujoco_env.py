@@ -16,8 +16,10 @@ import pytest
 
 import envs
 from envs.mamujoco import envs as mamujoco_envs
+from envs.mamujoco import graph
 
 NAMES = ["halfcheetah_2x3", "halfcheetah_6x1", "hopper_3x1", "humanoid_17x1", "reacher4_2x1"]
+LOCOMOTION = NAMES[:4]
 # name -> (obs_sizes (None: checked elsewhere), act_sizes, state_dim, episode_length, env dt)
 SPEC = {
     "halfcheetah_2x3": ((12, 12), (3, 3), 17, 1000, 0.05),
@@ -49,6 +51,8 @@ def test_make_builds_every_env_with_the_spec_sizes(name, reward):
     if obs_sizes is not None:
         assert e.obs_sizes == obs_sizes
     assert e.act_sizes == act_sizes and e.n_agents == len(act_sizes)
+    # sparse locomotion appends the progress x - x_init to the global state (Reacher4's touched flags are in)
+    state_dim += reward == "sparse" and name in LOCOMOTION
     assert e.state_dim == state_dim and e.episode_length == episode_length
     assert math.isclose(e.dt, dt)
     assert e.obs_index.shape == (e.n_agents, max(e.obs_sizes))
@@ -114,25 +118,27 @@ def random_state_args(e, n: int, seed: int):
 
 
 @functools.cache
-def observe_pair(name: str):
-    e = env(name)
+def observe_pair(name: str, reward: str = "dense"):
+    e = env(name, reward)
 
-    def f(qpos, qvel, touched):
+    def f(qpos, qvel, touched, x_init):
         if name.startswith("reacher4"):
             state = e.state_from(qpos, qvel, touched)
         else:
-            state = e.state_from(qpos, qvel)
+            state = e.state_from(qpos, qvel, x_init)
         return e.observe(state), e.obs_from_global(e.global_state(state))
 
     return jax.jit(jax.vmap(f))
 
 
+@pytest.mark.parametrize("reward", ["dense", "sparse"])
 @pytest.mark.parametrize("name", NAMES)
-def test_obs_from_global_equals_observe_at_random_states(name):
-    e = env(name)
+def test_obs_from_global_equals_observe_at_random_states(name, reward):
+    e = env(name, reward)
     qpos, qvel = random_state_args(e, 5, seed=0)
     touched = jax.random.bernoulli(jax.random.PRNGKey(0), 0.5, (5, 4))
-    observed, rebuilt = observe_pair(name)(qpos, qvel, touched)
+    x_init = jax.random.uniform(jax.random.PRNGKey(1), (5,), minval=-20.0, maxval=20.0)
+    observed, rebuilt = observe_pair(name, reward)(qpos, qvel, touched, x_init)
     assert observed.shape == (5, e.n_agents, e.obs_dim)
     np.testing.assert_array_equal(np.asarray(observed), np.asarray(rebuilt))
     assert np.all(np.isfinite(np.asarray(observed)))
@@ -206,6 +212,100 @@ def test_halfcheetah_sparse_reward_is_one_beyond_forward_distance():
         assert not bool(terminal) and int(next_state.step) == 1
         progress = float(next_state.data.qpos[0]) - x_init
         assert math.isclose(float(e.info(next_state)["x_progress"]), progress, abs_tol=1e-5)
+
+
+# ----- sparse rewards: the progress x - x_init is part of the global state -----
+SPARSE_BATCH, SPARSE_STEPS = 8, 10
+
+
+@functools.cache
+def sparse_rollout(name: str):
+    """jit(states, actions [T, B, ...], keys [T, B]) -> (rewards [T, B], final global states [T, B, D])."""
+    step = jax.vmap(env(name, "sparse").step)
+
+    def body(states, xs):
+        states, ts = step(states, *xs)
+        return states, (ts.reward, ts.final_global_state)
+
+    return jax.jit(lambda states, actions, keys: jax.lax.scan(body, states, (actions, keys))[1])
+
+
+def sparse_start(name: str, x_init_shift):
+    """SPARSE_BATCH reset states (all the same when the keys are) with x_init moved by `x_init_shift`."""
+    states = jitted(name, "sparse", "reset_state", True)(
+        jax.random.split(jax.random.PRNGKey(20), SPARSE_BATCH)
+    )
+    return states.replace(x_init=states.x_init + x_init_shift)
+
+
+def sparse_inputs(e, seed: int, same_for_all: bool = False):
+    n = 1 if same_for_all else SPARSE_BATCH
+    action_keys = jax.random.split(jax.random.PRNGKey(seed), SPARSE_STEPS * n)
+    actions = jax.vmap(e.random_actions)(action_keys).reshape(SPARSE_STEPS, n, e.n_agents, e.act_dim)
+    actions = jnp.broadcast_to(actions, (SPARSE_STEPS, SPARSE_BATCH, e.n_agents, e.act_dim))
+    keys = jax.random.split(jax.random.PRNGKey(seed + 1), SPARSE_STEPS * SPARSE_BATCH)
+    return actions, keys.reshape(SPARSE_STEPS, SPARSE_BATCH, -1)
+
+
+@pytest.mark.parametrize("name", LOCOMOTION)
+def test_sparse_reward_is_a_function_of_the_reached_global_state_and_the_action(name):
+    """What a critic can learn: r = 1[progress entry of the reached global state > d] - ctrl_cost(action)."""
+    e = env(name, "sparse")
+    d = e.forward_distance
+    assert e.layout.position(("progress", 0, 0)) == e.state_dim - 1
+    # x_init placed so that every rollout starts within 0.05 of the threshold, on either side of it
+    states = sparse_start(name, -d + jnp.linspace(-0.05, 0.05, SPARSE_BATCH))
+    actions, keys = sparse_inputs(e, seed=21)
+    rewards, final_gs = (np.asarray(x) for x in sparse_rollout(name)(states, actions, keys))
+    ctrl = np.asarray(jax.vmap(jax.vmap(e.ctrl_from_actions))(actions))
+    ctrl_cost = e.ctrl_cost_weight * np.sum(np.square(ctrl), axis=-1)
+    progressed = final_gs[..., -1] > d
+    np.testing.assert_allclose(rewards, progressed.astype(np.float32) - ctrl_cost, rtol=0, atol=1e-6)
+    assert progressed.any() and not progressed.all()
+
+
+@pytest.mark.parametrize("name", LOCOMOTION)
+def test_sparse_reward_and_global_state_see_x_init_where_the_dense_state_is_the_same(name):
+    e, dense = env(name, "sparse"), env(name)
+    d = e.forward_distance
+    # one physics state (same reset key) and the same actions everywhere; origins 0.5 beyond / short of d
+    far = np.arange(SPARSE_BATCH) % 2 == 0
+    states = jitted(name, "sparse", "reset_state", True)(jnp.stack([jax.random.PRNGKey(22)] * SPARSE_BATCH))
+    states = states.replace(x_init=states.x_init - d + jnp.where(far, -0.5, 0.5))
+    dense_gs = np.asarray(jax.vmap(dense.global_state)(states))
+    sparse_gs = np.asarray(jax.vmap(e.global_state)(states))
+    np.testing.assert_array_equal(dense_gs, np.broadcast_to(dense_gs[0], dense_gs.shape))
+    np.testing.assert_array_equal(sparse_gs[:, :-1], dense_gs)
+    assert np.all(sparse_gs[far, -1] > d) and np.all(sparse_gs[~far, -1] < d)
+    actions, keys = sparse_inputs(e, seed=23, same_for_all=True)
+    rewards, final_gs = (np.asarray(x) for x in sparse_rollout(name)(states, actions, keys))
+    np.testing.assert_allclose(rewards[0, far] - rewards[0, ~far], 1.0, atol=1e-6)
+    np.testing.assert_array_equal(final_gs[0, far, :-1], final_gs[0, ~far, :-1])
+    np.testing.assert_allclose(final_gs[0, far, -1] - final_gs[0, ~far, -1], 1.0, atol=1e-5)
+
+
+@functools.cache
+def both_global_states(name: str):
+    sparse, dense = env(name, "sparse"), env(name)
+
+    def f(qpos, qvel, x_init):
+        state = sparse.state_from(qpos, qvel, x_init)
+        return sparse.global_state(state), dense.global_state(state)
+
+    return jax.jit(jax.vmap(f))
+
+
+@pytest.mark.parametrize("name", LOCOMOTION)
+def test_sparse_global_state_is_the_dense_one_then_x_minus_x_init(name):
+    e = env(name, "sparse")
+    qpos, qvel = random_state_args(e, 5, seed=24)
+    x_init = jax.random.uniform(jax.random.PRNGKey(25), (5,), minval=-20.0, maxval=20.0)
+    sparse_gs, dense_gs = (np.asarray(x) for x in both_global_states(name)(qpos, qvel, x_init))
+    assert sparse_gs.shape == (5, env(name).state_dim + 1) == (5, e.state_dim)
+    np.testing.assert_array_equal(sparse_gs[:, :-1], dense_gs)
+    x = np.asarray(qpos)[:, graph.joint(e.mj_model, e.x_joint).qpos]  # root x (humanoid: qpos[0])
+    np.testing.assert_allclose(sparse_gs[:, -1], x - np.asarray(x_init), rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(e.obs_index, env(name).obs_index)  # agent observations unchanged
 
 
 def placed_hopper(e, z=None, angle=None, x_velocity=0.0):
@@ -291,6 +391,10 @@ def test_reacher4_coverage_and_sparse_bonus_once():
     state, reward, terminal = step(state, zero_actions)
     assert float(info(state)["coverage"]) == 0.0 and float(reward) == 0.0 and not bool(terminal)
     rewards = []
+    # The sparse reward needs no extra global state entry: it is a function of the touched flags of the
+    # global states before and after the step, which the global state (and every agent) already has.
+    touched_at = [e.layout.position(("touched", t, 0)) for t in range(4)]
+    assert e.state_dim == env("reacher4_2x1").state_dim == 20
     for k, target in enumerate([*e.targets, e.targets[0]]):
         placed = place(arm_angles_reaching(e, target), zero_qvel, state.touched)
         assert float(info(placed)["min_target_distance"]) < 1e-5
@@ -299,6 +403,9 @@ def test_reacher4_coverage_and_sparse_bonus_once():
         reached = info(state)
         assert float(reached["coverage"]) == min(k + 1, 4) / 4
         assert int(reached["targets_touched"]) == min(k + 1, 4)
+        before = np.asarray(e.global_state(placed))[touched_at] == 1.0
+        after = np.asarray(e.global_state(state))[touched_at] == 1.0
+        assert float(reward) == 50.0 * float(after.all() and not before.all())
     assert rewards == [0.0, 0.0, 0.0, 50.0, 0.0]
 
 

@@ -3,7 +3,10 @@
 Physics, rewards, termination and reset noise follow Gymnasium's v5 single-agent envs (half_cheetah_v5,
 hopper_v5, humanoid_v5); agent partitions, neighbour graphs (agent_obsk = 1) and observation order follow
 Gymnasium-Robotics MaMuJoCo (mujoco_multi.py / obsk.py). The global state is Gymnasium's single-agent
-observation. Sparse rewards are this project's choice (SPEC section 4).
+observation. Sparse rewards are this project's choice (SPEC section 4); they depend on the progress
+x - x_init (root x since reset), which Gymnasium's observation leaves out, so with reward="sparse" the global
+state ends with that progress (one more entry, after every entry the agent observations index) and the
+sparse reward is a function of the reached global state and the action.
 """
 
 from __future__ import annotations
@@ -30,6 +33,9 @@ class LocomotionState:
     x_init: jax.Array  # [] float32, root x at reset (sparse reward origin)
 
 
+PROGRESS = graph.Segment("progress", (0,))  # sparse only: root x - x_init, the last global state entry
+
+
 def _joint_items(model, name: str, category: str) -> list[graph.Item]:
     """Items a category contributes for one hinge/slide joint (MaMuJoCo build_obs semantics)."""
     j = graph.joint(model, name)
@@ -43,7 +49,10 @@ def _joint_items(model, name: str, category: str) -> list[graph.Item]:
 
 
 class Locomotion(base.MJXEnv):
-    """Forward running. Dense: forward velocity (+ healthy) - costs; sparse: +1 beyond forward_distance."""
+    """Forward running. Dense: forward velocity (+ healthy) - costs; sparse: +1 beyond forward_distance.
+
+    Global state: Gymnasium's observation, plus (sparse only) the progress `qpos[x_joint] - x_init` last.
+    """
 
     asset: str
     timestep: float
@@ -69,11 +78,13 @@ class Locomotion(base.MJXEnv):
         ]
         self.edges = edges
         self._x_qpos = graph.joint(model, self.x_joint).qpos
+        # Appended last, so the sparse layout shares every position (and obs_index) with the dense one.
+        segments = segments_fn(model) + ([PROGRESS] if self.reward_type == "sparse" else [])
         self._setup(
             mj_model=model,
             frame_skip=self.frame_skip,
             partition=partition,
-            layout=graph.StateLayout(segments_fn(model)),
+            layout=graph.StateLayout(segments),
             obs_items=obs_items,
             episode_length=episode_length,
         )
@@ -95,6 +106,20 @@ class Locomotion(base.MJXEnv):
     def complete_step(self, data: mjx.Data) -> mjx.Data:
         """Derived fields computed after the frame-skipped steps (where MujocoEnv runs rnePostConstraint)."""
         return data
+
+    def data_features(self, data: mjx.Data) -> dict[str, jax.Array]:
+        """Feature name -> rows of the physics features the global state picks from (Gymnasium's obs)."""
+        raise NotImplementedError
+
+    def progress(self, state: LocomotionState) -> jax.Array:
+        """Root x travelled since reset, `qpos[x_joint] - x_init`: what the sparse reward thresholds."""
+        return state.data.qpos[self._x_qpos] - state.x_init
+
+    def features(self, state: LocomotionState) -> dict[str, jax.Array]:
+        features = self.data_features(state.data)
+        if self.reward_type == "sparse":
+            features["progress"] = self.progress(state)[None]
+        return features
 
     def forward_position(self, data: mjx.Data) -> jax.Array:
         """The x whose finite difference is the rewarded forward velocity."""
@@ -123,6 +148,7 @@ class Locomotion(base.MJXEnv):
         ctrl = self.ctrl_from_actions(actions)
         x_before = self.forward_position(state.data)
         data = self.complete_step(self.physics_step(state.data, ctrl))
+        next_state = state.replace(data=data, step=state.step + 1)
         x_velocity = (self.forward_position(data) - x_before) / self.dt
         ctrl_cost = self.ctrl_cost_weight * jnp.sum(jnp.square(ctrl))
         healthy = self.is_healthy(data)
@@ -134,15 +160,14 @@ class Locomotion(base.MJXEnv):
                 - self.extra_cost(data)
             )
         else:
-            progressed = data.qpos[self._x_qpos] - state.x_init > self.forward_distance
+            # the progress entry of next_state's sparse global state, so the reward is a function of it
+            progressed = self.progress(next_state) > self.forward_distance
             reward = progressed.astype(jnp.float32) - ctrl_cost
         terminal = jnp.logical_and(self.terminate_when_unhealthy, jnp.logical_not(healthy))
-        next_state = state.replace(data=data, step=state.step + 1)
         return next_state, reward, terminal
 
     def info(self, state: LocomotionState) -> dict[str, jax.Array]:
-        x = state.data.qpos[self._x_qpos]
-        return {"x_position": x, "x_progress": x - state.x_init}
+        return {"x_position": state.data.qpos[self._x_qpos], "x_progress": self.progress(state)}
 
 
 def _all_rows_but(n: int, skipped: set[int]) -> tuple[int, ...]:
@@ -176,6 +201,8 @@ HALFCHEETAH_EDGES = (
 
 
 class HalfCheetah(Locomotion):
+    """Global state: qpos[1:], qvel (17), then with reward="sparse" the progress qpos[rootx] - x_init."""
+
     asset = "half_cheetah.xml"
     timestep = 0.01
     frame_skip = 5
@@ -213,8 +240,8 @@ class HalfCheetah(Locomotion):
             episode_length,
         )
 
-    def features(self, state: LocomotionState):
-        return {"qpos": state.data.qpos, "qvel": state.data.qvel}
+    def data_features(self, data):
+        return {"qpos": data.qpos, "qvel": data.qvel}
 
     def reset_noise(self, key):
         # half_cheetah_v5: qpos + U(-s, s), qvel + s * N(0, 1)
@@ -241,7 +268,10 @@ class HalfCheetah6x1(HalfCheetah):
 
 
 class Hopper3x1(Locomotion):
-    """Agents: thigh_joint, leg_joint, foot_joint. Observed qvel are clipped to [-10, 10] as in Gymnasium."""
+    """Agents: thigh_joint, leg_joint, foot_joint. Observed qvel are clipped to [-10, 10] as in Gymnasium.
+
+    Global state: qpos[1:] and clipped qvel (11), then with reward="sparse" the progress qpos[rootx] - x_init.
+    """
 
     name = "hopper_3x1"
     asset = "hopper.xml"
@@ -297,8 +327,8 @@ class Hopper3x1(Locomotion):
         # hopper_v5 state_vector()[2:]: everything but root x and z positions
         self._checked_qpos = jnp.asarray(_all_rows_but(model.nq, {self._x_qpos, self._z_qpos}))
 
-    def features(self, state: LocomotionState):
-        return {"qpos": state.data.qpos, "qvel": jnp.clip(state.data.qvel, -10.0, 10.0)}
+    def data_features(self, data):
+        return {"qpos": data.qpos, "qvel": jnp.clip(data.qvel, -10.0, 10.0)}
 
     def is_healthy(self, data):
         z, angle = data.qpos[self._z_qpos], data.qpos[self._angle_qpos]
@@ -359,6 +389,8 @@ class Humanoid17x1(Locomotion):
 
     Each agent observes its joint's qpos, qvel and qfrc_actuator plus cinert, cvel and cfrc_ext of the body
     the joint moves, then the qpos of its graph neighbours, then the torso (root) qpos[2:7] and qvel[:6].
+    Global state: humanoid_v5's observation (348), then with reward="sparse" the progress of the root x,
+    qpos[0] - x_init (the sparse reward's x; the dense reward's forward position is the COM's).
     """
 
     name = "humanoid_17x1"
@@ -414,8 +446,7 @@ class Humanoid17x1(Locomotion):
         mass = jnp.asarray(self.mj_model.body_mass, jnp.float32)
         self._mass_fraction = mass / jnp.sum(mass)
 
-    def features(self, state: LocomotionState):
-        d = state.data
+    def data_features(self, d):
         return {
             "qpos": d.qpos,
             "qvel": d.qvel,
