@@ -122,7 +122,18 @@ def extra_rows(**kwargs) -> list[Row]:
         return []
     accepted = inspect.signature(mjx_rows).parameters
     rows = mjx_rows(**{k: v for k, v in kwargs.items() if k in accepted})
-    return [r if isinstance(r, Row) else Row(**r) for r in rows]
+    # mjx_rows gives dicts with more columns than Row holds: keep the ones Row has
+    return [
+        r
+        if isinstance(r, Row)
+        else Row(
+            r["env"],
+            f"mjx {jax.default_backend()} solver {r.get('solver', '-')}",
+            r["batch"],
+            r["steps_per_s"],
+        )
+        for r in rows
+    ]
 
 
 def speedup(row: Row, rows: list[Row]) -> str:

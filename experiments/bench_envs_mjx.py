@@ -12,8 +12,11 @@ overhead_pct = (bare steps/s / env steps/s - 1) * 100: the extra time per env st
 
 `mjx_rows` is also the hook that experiments/bench_envs.py calls.
 
+--solver picks the MJX solver caps: "default" (each env's default caps), "asset" (the asset's own solver,
+the envs' default before issue 13) or ITERATIONSxLS_ITERATIONS.
+
 Usage: python experiments/bench_envs_mjx.py [--envs halfcheetah_2x3,...] [--batches 1,256] [--repeats 3]
-       [--steps N] [--out BENCH.md] [--smoke]
+       [--steps N] [--solver default|asset|4x4] [--out BENCH.md] [--smoke]
 """
 
 from __future__ import annotations
@@ -90,14 +93,27 @@ def timed_call(rollout, carry) -> float:
     return time.perf_counter() - start
 
 
-def measure(name: str, batch: int, n_steps: int, repeats: int) -> dict:
+def solver_options(text: str) -> dict[str, int]:
+    """ "default" -> {} (the env's defaults), "asset" -> the asset's own solver, "4x2" -> caps 4 and 2."""
+    if text == "default":
+        return {}
+    if text == "asset":
+        return {"solver_iterations": 0, "ls_iterations": 0}
+    try:
+        iterations, ls = (int(v) for v in text.split("x"))
+    except ValueError:
+        raise ValueError(f"solver {text!r}: expected default, asset or ITERATIONSxLS_ITERATIONS") from None
+    return {"solver_iterations": iterations, "ls_iterations": ls}
+
+
+def measure(name: str, batch: int, n_steps: int, repeats: int, solver: str = "default") -> dict:
     """Env and bare loops from the same reset states, the same number of steps, the same action law.
 
     Every timed call restarts from those states: the physics cost depends on the state (a fallen Humanoid or
     Hopper has fewer active contacts than a standing one), and only the env resets fallen bodies, so threading
     the carry through the calls would compare different state distributions, not the wrapper's cost.
     """
-    env = registry.make(name)
+    env = registry.make(name, **solver_options(solver))
     reset_key, env_key, bare_key = jax.random.split(jax.random.key(0), 3)
     states, _ = jax.jit(jax.vmap(env.reset))(jax.random.split(reset_key, batch))
     env_run, bare_run = env_rollout(env, batch, n_steps), bare_rollout(env, batch, n_steps)
@@ -112,6 +128,9 @@ def measure(name: str, batch: int, n_steps: int, repeats: int) -> dict:
     bare_sps = batch * n_steps / statistics.median(bare_times)
     return {
         "env": name,
+        "solver": "x".join(
+            str(int(v)) for v in (env.mj_model.opt.iterations, env.mj_model.opt.ls_iterations)
+        ),
         "batch": batch,
         "steps_per_s": env_sps,
         "bare_mjx_steps_per_s": bare_sps,
@@ -125,6 +144,7 @@ def mjx_rows(
     smoke: bool = False,
     envs: list[str] | tuple[str, ...] | None = None,
     n_steps: int | None = None,
+    solver: str = "default",
 ) -> list[dict]:
     """One row per (MJX env, batch): env steps/s, bare mjx.step steps/s and the wrapper overhead in %.
 
@@ -139,10 +159,10 @@ def mjx_rows(
     rows = []
     for name in names:
         for batch in batches:
-            rows.append(measure(name, int(batch), n_steps or DEFAULT_STEPS, repeats))
+            rows.append(measure(name, int(batch), n_steps or DEFAULT_STEPS, repeats, solver))
             r = rows[-1]
             print(
-                f"{name} batch {batch}: {r['steps_per_s']:,.0f} env steps/s, "
+                f"{name} solver {r['solver']} batch {batch}: {r['steps_per_s']:,.0f} env steps/s, "
                 f"bare mjx {r['bare_mjx_steps_per_s']:,.0f}, overhead {r['overhead_pct']:.1f}%",
                 file=sys.stderr,
                 flush=True,
@@ -171,12 +191,13 @@ def markdown(rows: list[dict], command: str, load: str) -> str:
         f"python {platform.python_version()}",
         f"- command: `{command}`",
         "",
-        "| env | batch | env steps/s | bare mjx.step steps/s | wrapper overhead |",
-        "|---|---:|---:|---:|---:|",
+        "| env | solver (iterations x ls) | batch | env steps/s | bare mjx.step steps/s | wrapper overhead |",
+        "|---|---|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['env']} | {r['batch']} | {r['steps_per_s']:,.0f} | {r['bare_mjx_steps_per_s']:,.0f} "
+            f"| {r['env']} | {r['solver']} | {r['batch']} | {r['steps_per_s']:,.0f} "
+            f"| {r['bare_mjx_steps_per_s']:,.0f} "
             f"| {r['overhead_pct']:.1f}% |"
         )
     return "\n".join(lines) + "\n"
@@ -190,6 +211,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument(
         "--steps", type=int, default=None, help="scan length per timed call (default by batch)"
     )
+    parser.add_argument("--solver", default="default", help="default, asset or ITERATIONSxLS_ITERATIONS")
     parser.add_argument("--out", default=None, help="also write the markdown report to this path")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, to check that the script runs")
     args = parser.parse_args(argv)
@@ -198,11 +220,15 @@ def main(argv=None) -> list[dict]:
     if unknown:
         parser.error(f"not MJX envs: {', '.join(unknown)}; choose from {', '.join(MJX_ENVS)}")
     batches = [int(b) for b in args.batches.split(",") if b]
+    try:
+        solver_options(args.solver)
+    except ValueError as err:
+        parser.error(str(err))
     if min(batches) < 1 or args.repeats < 1 or (args.steps is not None and args.steps < 1):
         parser.error(f"batches, repeats, steps must be >= 1: {batches}, {args.repeats}, {args.steps}")
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "unknown"
     command = "python experiments/bench_envs_mjx.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    rows = mjx_rows(batches, args.repeats, args.smoke, envs=names, n_steps=args.steps)
+    rows = mjx_rows(batches, args.repeats, args.smoke, envs=names, n_steps=args.steps, solver=args.solver)
     report = markdown(rows, command, load)
     print(report)
     if args.out:

@@ -16,8 +16,9 @@ Sections (each prints its rows as it goes; one markdown table is printed last an
    (default 1, 2, 4, ... up to the local device count) and each seed count in --scale-seeds, the seeds
    sharded over the devices (cpig_jax.sharding, as `run.py --devices N`).
 
-MuJoCo rows can be repeated per MJX solver setting (--solvers default,4x4: ITERATIONSxLS_ITERATIONS, the
-envs' solver_iterations / ls_iterations options; "default" keeps the asset's), CPIG-DM rows per denoising
+MuJoCo rows can be repeated per MJX solver setting (--solvers default,asset,4x4: ITERATIONSxLS_ITERATIONS, the
+envs' solver_iterations / ls_iterations options; "default" keeps each env's default caps, "asset" the
+asset's own solver, the envs' default before issue 13), CPIG-DM rows per denoising
 step count (--dm-steps 10,20).
 
 Timing: warm-up (compilation) excluded, `block_until_ready`, median of --repeats calls
@@ -66,15 +67,17 @@ MPE = ("navigation", "reference")
 
 
 def parse_solver(text: str) -> tuple[tuple[str, int], ...]:
-    """ "default" -> () (the asset's solver); "4x4" -> solver_iterations 4, ls_iterations 4 (env options,
-    sorted by name as Config.env_options keeps them)."""
+    """ "default" -> () (the env's default caps); "asset" -> both 0 (the asset's solver); "4x4" ->
+    solver_iterations 4, ls_iterations 4 (env options, sorted by name as Config.env_options keeps them)."""
     if text == "default":
         return ()
+    if text == "asset":
+        return (("ls_iterations", 0), ("solver_iterations", 0))
     try:
         iterations, ls = (int(v) for v in text.split("x"))
     except ValueError:
         raise SystemExit(
-            f"solver {text!r}: expected 'default' or ITERATIONSxLS_ITERATIONS, e.g. 4x4"
+            f"solver {text!r}: expected 'default', 'asset' or ITERATIONSxLS_ITERATIONS, e.g. 4x4"
         ) from None
     return (("ls_iterations", ls), ("solver_iterations", iterations))
 
