@@ -30,6 +30,16 @@ SPEC = {
 }
 
 
+# (solver_iterations, ls_iterations) each env gets by default (envs/mamujoco/README.md, "Solver options")
+DEFAULT_SOLVER = {
+    "halfcheetah_2x3": (4, 2),
+    "halfcheetah_6x1": (4, 2),
+    "hopper_3x1": (4, 2),
+    "humanoid_17x1": (8, 2),
+    "reacher4_2x1": (2, 2),
+}
+
+
 @functools.cache
 def env(name: str, reward: str = "dense", **options):
     return envs.make(name, reward, **options)
@@ -95,13 +105,20 @@ def test_options_are_validated_eagerly(name, options, match):
 
 @pytest.mark.parametrize("name", ["halfcheetah_6x1", "hopper_3x1", "humanoid_17x1", "reacher4_2x1"])
 def test_solver_options_reach_the_mj_model_and_the_mjx_model(name):
-    default = envs.make(name)
     capped = envs.make(name, solver_iterations=3, ls_iterations=2)
     for m in (capped.mj_model.opt, capped.model.opt):
         assert (m.iterations, m.ls_iterations) == (3, 2)
-    # 0 (ASSET_SOLVER) keeps the asset's values (humanoid's asset sets 8 iterations; MuJoCo's: 100 / 50).
+    # the defaults are each task's measured caps (DEFAULT_SOLVER, tests/test_mamujoco_parity.py holds them
+    # to C stepping of the asset's own solver) and are what env_options lists
+    default, options = envs.make(name), envs.env_options(name)
+    assert (options["solver_iterations"], options["ls_iterations"]) == DEFAULT_SOLVER[name]
+    for m in (default.mj_model.opt, default.model.opt):
+        assert (m.iterations, m.ls_iterations) == DEFAULT_SOLVER[name]
+    # 0 (ASSET_SOLVER) keeps the asset's values (humanoid's asset sets 8 iterations; MuJoCo's: 100 / 50)
+    asset = envs.make(name, solver_iterations=0, ls_iterations=0)
     expected = (8, 50) if name == "humanoid_17x1" else (100, 50)
-    assert (default.model.opt.iterations, default.model.opt.ls_iterations) == expected
+    for m in (asset.mj_model.opt, asset.model.opt):
+        assert (m.iterations, m.ls_iterations) == expected
 
 
 def test_bad_reward_type_is_rejected_by_the_class_too():

@@ -28,7 +28,7 @@ from gymnasium_robotics.envs.multiagent_mujoco import obsk  # noqa: E402
 
 import envs  # noqa: E402
 from envs.mamujoco import graph  # noqa: E402
-from envs.mamujoco.base import ASSET_DIR  # noqa: E402
+from envs.mamujoco.base import ASSET_DIR, ASSET_SOLVER, load_model  # noqa: E402
 
 MAMUJOCO = {
     "halfcheetah_2x3": ("HalfCheetah", "2x3"),
@@ -260,14 +260,22 @@ def test_humanoid_observations_match_gymnasium_and_mamujoco_build_obs():
 
 
 # ----- dynamics against MuJoCo's C stepping -----
+# The reference is always mj_step of the asset's own model (its own solver settings, MuJoCo's 100 / 50
+# unless the asset sets them): the env's DEFAULT solver caps (the cheapest that stay within these bounds,
+# envs/mamujoco/README.md "Solver options") and the asset-solver option (solver_iterations = ls_iterations =
+# ASSET_SOLVER) are both held to the bounds below.
 # (env, rollout bound on qpos, rollout bound on qvel, steps the bound covers). Measured on CPU with these
-# seeds, float32 MJX vs float64 C, max abs error over the steps (qpos / qvel):
+# seeds, float32 MJX with the asset's solver vs float64 C, max abs error over the steps (qpos / qvel):
 #   halfcheetah 7.1e-5 / 7.0e-3 over 25 steps (the qvel peak is a foot impact at step 12); beyond that the
 #     contact dynamics amplify rounding ~1.5x per step (6.3e-2 / 2.7 at step 100) and float64 MJX diverges
 #     the same way, only later (see the x64 test), so the 100-step check is the one-step error below;
 #   hopper 4.3e-6 / 2.4e-5, humanoid 2.5e-5 / 6.7e-4, reacher4 2.9e-5 / 1.4e-4 over 100 steps.
 # One env step from each of the 100 C states (no accumulation): halfcheetah 3.3e-6 / 1.9e-4, hopper
 # 4.1e-7 / 3.8e-6, humanoid 1.4e-6 / 5.8e-5, reacher4 6.4e-7 / 2.6e-6.
+# The default caps (experiments/solver_caps.py, 2026-12-15): halfcheetah 4 x 2, hopper 4 x 2 and reacher4
+# 2 x 2 give the same errors as the asset's solver to three digits; humanoid 8 x 2 3.8e-5 / 6.3e-4 (one step
+# 1.4e-6 / 5.8e-5). One iteration fewer fails these bounds: halfcheetah 2 x 2-8 0.35 / 7.5, hopper 2 x 2
+# 1.1e-3 / 1.6e-2, humanoid 4 x 4 0.15 / 10.7, reacher4 1 x 4 1.0 / 1.5.
 DYNAMICS = [
     ("halfcheetah_2x3", 1e-3, 5e-2, 25),
     ("hopper_3x1", 3e-5, 5e-4, DYN_STEPS),
@@ -278,9 +286,24 @@ DYNAMICS = [
 ONE_STEP_QPOS, ONE_STEP_QVEL = 3e-5, 2e-3
 
 
-def c_trajectory(e, state, actions):
-    """qpos/qvel after each env step of mj_step on the same MjModel, and the C state before each step."""
-    m = e.mj_model
+ASSET_OPTIONS = {"solver_iterations": ASSET_SOLVER, "ls_iterations": ASSET_SOLVER}
+
+
+@functools.cache
+def asset_env(name: str):
+    return envs.make(name, **ASSET_OPTIONS)
+
+
+def asset_model(e) -> mujoco.MjModel:
+    """The asset's MjModel with the asset's own solver settings, whatever caps env `e` was built with."""
+    return load_model(e.asset, e.timestep)
+
+
+def c_trajectory(e, state, actions, model: mujoco.MjModel | None = None):
+    """qpos/qvel after each env step of mj_step, and the C state before each step.
+
+    `model`: the MjModel C steps (default: the asset's own, uncapped solver, `asset_model(e)`)."""
+    m = asset_model(e) if model is None else model
     d = mujoco.MjData(m)
     d.qpos[:], d.qvel[:] = np.asarray(state.data.qpos, np.float64), np.asarray(state.data.qvel, np.float64)
     mujoco.mj_forward(m, d)
@@ -295,8 +318,26 @@ def c_trajectory(e, state, actions):
 
 
 @pytest.mark.parametrize("name,qpos_tol,qvel_tol,horizon", DYNAMICS)
-def test_dynamics_match_mujoco_c_stepping(name, qpos_tol, qvel_tol, horizon):
-    e, step = env(name), step_fn(name)
+def test_default_env_dynamics_match_mujoco_c_stepping_of_the_asset_solver(name, qpos_tol, qvel_tol, horizon):
+    """The guarantee users get: the env as `envs.make(name)` builds it follows C with the asset's solver."""
+    e = env(name)
+    assert (e.mj_model.opt.iterations, e.mj_model.opt.ls_iterations) == e.solver  # the default caps
+    check_dynamics(e, step_fn(name), qpos_tol, qvel_tol, horizon)
+
+
+@pytest.mark.parametrize("name,qpos_tol,qvel_tol,horizon", DYNAMICS)
+def test_asset_solver_option_dynamics_match_mujoco_c_stepping(name, qpos_tol, qvel_tol, horizon):
+    e = asset_env(name)
+    reference = asset_model(e).opt
+    assert (e.mj_model.opt.iterations, e.mj_model.opt.ls_iterations) == (
+        reference.iterations,
+        reference.ls_iterations,
+    )
+    check_dynamics(e, jax.jit(e.step_state), qpos_tol, qvel_tol, horizon)
+
+
+def check_dynamics(e, step, qpos_tol, qvel_tol, horizon):
+    name = e.name
     state = jax.jit(e.reset_state)(jax.random.PRNGKey(7))
     actions = (
         np.asarray(
@@ -325,7 +366,8 @@ def test_dynamics_match_mujoco_c_stepping(name, qpos_tol, qvel_tol, horizon):
         one_qpos.append(np.abs(np.asarray(s.data.qpos) - cq).max())
         one_qvel.append(np.abs(np.asarray(s.data.qvel) - cv).max())
     print(
-        f"{name}: rollout max err qpos {qpos_err[:horizon].max():.2e} qvel {qvel_err[:horizon].max():.2e} "
+        f"{name} solver {e.solver}: rollout max err qpos {qpos_err[:horizon].max():.2e} "
+        f"qvel {qvel_err[:horizon].max():.2e} "
         f"over {horizon} steps (at step 100: {qpos_err[-1]:.2e} / {qvel_err[-1]:.2e}); "
         f"one-step max err qpos {max(one_qpos):.2e} qvel {max(one_qvel):.2e}"
     )
@@ -335,12 +377,12 @@ def test_dynamics_match_mujoco_c_stepping(name, qpos_tol, qvel_tol, horizon):
     assert max(one_qpos) < ONE_STEP_QPOS and max(one_qvel) < ONE_STEP_QVEL
 
 
-# Capped solvers (the speed options of BENCHMARKS.md) change the model that both steppers use: MJX still
-# follows mj_step of that MjModel. Measured over 25 steps (max qpos / qvel error): halfcheetah 4 / 4 7.1e-5 /
-# 7.0e-3 (C's float64 solver converges within 4 iterations there: its capped and default trajectories are
-# identical, while float32 MJX rarely meets the 1e-8 tolerance and would run all 100); humanoid 1 / 4 (Brax's
-# MJX humanoid) 2.4e-3 / 1.6e-1: one Newton step leaves an unconverged, more rounding-sensitive solution, and
-# the capped model is far from the default one (C qpos 0.28 apart), which the test checks too.
+# Caps below the defaults change the model that both steppers use: MJX still follows mj_step of that
+# MjModel. Measured over 25 steps (max qpos / qvel error): halfcheetah 4 / 4 (Brax's) 7.1e-5 / 7.0e-3 (C's
+# float64 solver converges within 4 iterations there: its capped and asset-solver trajectories are
+# identical); humanoid 1 / 4 (Brax's MJX humanoid) 2.4e-3 / 1.6e-1: one Newton step leaves an unconverged,
+# more rounding-sensitive solution, and the capped model is far from the asset's (C qpos 0.28 apart),
+# which the test checks too.
 CAPPED = [
     ("halfcheetah_2x3", {"solver_iterations": 4, "ls_iterations": 4}, 1e-3, 5e-2),
     ("humanoid_17x1", {"solver_iterations": 1, "ls_iterations": 4}, 1e-2, 5e-1),
@@ -362,7 +404,7 @@ def test_capped_solver_dynamics_match_mujoco_c_stepping_of_the_same_model(name, 
         )
         * e.action_mask
     )
-    _, c_qpos, c_qvel = c_trajectory(e, state, actions)
+    _, c_qpos, c_qvel = c_trajectory(e, state, actions, model=e.mj_model)
     step = jax.jit(e.step_state)
     mjx_qpos, mjx_qvel = [], []
     s = state
@@ -372,11 +414,11 @@ def test_capped_solver_dynamics_match_mujoco_c_stepping_of_the_same_model(name, 
         mjx_qvel.append(np.asarray(s.data.qvel))
     qpos_err = np.abs(np.array(mjx_qpos) - c_qpos).max()
     qvel_err = np.abs(np.array(mjx_qvel) - c_qvel).max()
-    _, default_qpos, _ = c_trajectory(env(name), state, actions)
+    _, default_qpos, _ = c_trajectory(e, state, actions)  # the asset's solver
     model_gap = np.abs(default_qpos - c_qpos).max()
     print(
         f"{name} {options}: max err qpos {qpos_err:.2e} qvel {qvel_err:.2e}; "
-        f"capped vs default C qpos {model_gap:.2e}"
+        f"capped vs asset-solver C qpos {model_gap:.2e}"
     )
     assert qpos_err < qpos_tol and qvel_err < qvel_tol
     if name == "humanoid_17x1":  # MJX follows the capped model, not the default one
@@ -417,7 +459,7 @@ def test_rewards_terminals_and_global_state_match_gymnasium_v5_on_the_same_model
 
 X64_SCRIPT = """
 import jax, jax.numpy as jnp, numpy as np, mujoco, envs
-e = envs.make("halfcheetah_2x3")
+e = envs.make("halfcheetah_2x3", solver_iterations=0, ls_iterations=0)  # the asset's solver
 state = e.reset_state(jax.random.PRNGKey(7))
 actions = np.asarray(jax.random.uniform(jax.random.PRNGKey(8), (50, 2, 3), minval=-1, maxval=1))
 step = jax.jit(e.step_state)

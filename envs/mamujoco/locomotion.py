@@ -24,6 +24,12 @@ from envs.mamujoco import base, graph
 LOCAL_CATEGORIES = (("qpos", "qvel"), ("qpos",))
 HUMANOID_LOCAL_CATEGORIES = (("qpos", "qvel", "cinert", "cvel", "qfrc_actuator", "cfrc_ext"), ("qpos",))
 BODY_WIDTH = {"cinert": 10, "cvel": 6, "cfrc_ext": 6}
+# Default MJX solver caps (solver_iterations, ls_iterations): the cheapest measured setting that keeps each
+# task within tests/test_mamujoco_parity.py's bounds of MuJoCo's C stepping with the asset's own solver
+# (100 / 50; humanoid's asset: 8 / 50). 0 (base.ASSET_SOLVER) keeps the asset's. See envs/mamujoco/README.md.
+HALFCHEETAH_SOLVER = (4, 2)
+HOPPER_SOLVER = (4, 2)
+HUMANOID_SOLVER = (8, 2)
 
 
 @struct.dataclass
@@ -217,8 +223,8 @@ class HalfCheetah(Locomotion):
         forward_reward_weight: float = 1.0,
         ctrl_cost_weight: float = 0.1,
         reset_noise_scale: float = 0.1,
-        solver_iterations: int = base.ASSET_SOLVER,
-        ls_iterations: int = base.ASSET_SOLVER,
+        solver_iterations: int = HALFCHEETAH_SOLVER[0],
+        ls_iterations: int = HALFCHEETAH_SOLVER[1],
     ):
         self.reward_type = base.check_reward(self.name, reward)
         episode_length = base.check_int(self.name, "episode_length", episode_length)
@@ -293,8 +299,8 @@ class Hopper3x1(Locomotion):
         healthy_z_range: tuple[float, float] = (0.7, math.inf),
         healthy_angle_range: tuple[float, float] = (-0.2, 0.2),
         reset_noise_scale: float = 5e-3,
-        solver_iterations: int = base.ASSET_SOLVER,
-        ls_iterations: int = base.ASSET_SOLVER,
+        solver_iterations: int = HOPPER_SOLVER[0],
+        ls_iterations: int = HOPPER_SOLVER[1],
     ):
         n = self.name
         self.reward_type = base.check_reward(n, reward)
@@ -414,8 +420,8 @@ class Humanoid17x1(Locomotion):
         terminate_when_unhealthy: bool = True,
         healthy_z_range: tuple[float, float] = (1.0, 2.0),
         reset_noise_scale: float = 1e-2,
-        solver_iterations: int = base.ASSET_SOLVER,
-        ls_iterations: int = base.ASSET_SOLVER,
+        solver_iterations: int = HUMANOID_SOLVER[0],
+        ls_iterations: int = HUMANOID_SOLVER[1],
     ):
         n = self.name
         self.reward_type = base.check_reward(n, reward)

@@ -25,6 +25,8 @@ from envs.mamujoco import base, graph
 
 TARGET_ANGLES_DEG = (45.0, 135.0, 225.0, 315.0)
 ARM_REACH = 0.21  # link0 0.1 + link1-to-fingertip 0.11 in reacher.xml
+# Default MJX solver caps (solver_iterations, ls_iterations), measured as locomotion.py's (0: the asset's).
+REACHER4_SOLVER = (2, 2)
 
 
 @struct.dataclass
@@ -51,8 +53,8 @@ class Reacher4x2x1(base.MJXEnv):
         coverage_bonus: float = 50.0,
         ctrl_cost_weight: float = 1.0,
         reset_noise_scale: float = 0.1,
-        solver_iterations: int = base.ASSET_SOLVER,
-        ls_iterations: int = base.ASSET_SOLVER,
+        solver_iterations: int = REACHER4_SOLVER[0],
+        ls_iterations: int = REACHER4_SOLVER[1],
     ):
         n = self.name
         self.reward_type = base.check_reward(n, reward)
