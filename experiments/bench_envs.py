@@ -31,7 +31,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import envs
+if __package__ in (None, ""):  # run as a file: import this checkout's `envs`, `cpig_jax`, `experiments`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import envs  # noqa: E402
 
 SMOKE_BATCHES = (2,)
 SMOKE_STEPS = 5
@@ -113,16 +116,24 @@ def mpe2_row(name: str, n_steps: int, repeats: int) -> Row:
 
 def extra_rows(**kwargs) -> list[Row]:
     """Rows from other env families' benchmark modules (absent modules are skipped)."""
-    root = str(Path(__file__).resolve().parents[1])
-    if root not in sys.path:  # run as a script: make `experiments.*` importable
-        sys.path.insert(0, root)
     try:
         from experiments.bench_envs_mjx import mjx_rows
     except ImportError:
         return []
     accepted = inspect.signature(mjx_rows).parameters
     rows = mjx_rows(**{k: v for k, v in kwargs.items() if k in accepted})
-    return [r if isinstance(r, Row) else Row(**r) for r in rows]
+    # mjx_rows gives dicts with more columns than Row holds: keep the ones Row has
+    return [
+        r
+        if isinstance(r, Row)
+        else Row(
+            r["env"],
+            f"mjx {jax.default_backend()} solver {r.get('solver', '-')}",
+            r["batch"],
+            r["steps_per_s"],
+        )
+        for r in rows
+    ]
 
 
 def speedup(row: Row, rows: list[Row]) -> str:
