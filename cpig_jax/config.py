@@ -407,6 +407,11 @@ ALGO_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
         ),
         "mpe": dict(_HARL_COMMON, actor_lr=5e-4, critic_lr=5e-4, n_envs=20, hasac_alpha_lr=3e-4, n_step=20),
     },
+    # CPIG-w/o-CP's reference loss is a plain MSE of its deterministic action toward the B+ action, full
+    # behaviour cloning at every sample; at CPIG's alpha = 1 it cloned B+ (warm-up actions included) so hard
+    # that the short dense-Navigation learning run ended at -23.19 (random -24.41); alpha 0.4: -21.86, 0.1:
+    # -20.56 (tests/test_learning_baselines.py settings, seed 0, CPU, 2026-12-15). A choice, see README.
+    "cpig_wo_cp": {"mpe": dict(alpha=0.1), "mujoco": dict(alpha=0.1)},
 }
 # MAPPO: the MAPPO paper's MPE settings (it uses 128 envs; 40 x 25 steps make one rollout per 1000-step
 # evaluation period); HARL's tuned MAMuJoCo settings (HalfCheetah 2x3; HARL's rollout is 200 steps, 250 here

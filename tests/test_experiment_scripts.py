@@ -11,11 +11,17 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SCRIPTS = sorted(p.name for p in (REPO / "experiments").glob("*.py") if p.name != "__init__.py")
+# Scripts are the files with a main guard; library modules (reproduce_report.py) are imported by them.
+SCRIPTS = sorted(
+    p.name for p in (REPO / "experiments").glob("*.py") if 'if __name__ == "__main__":' in p.read_text()
+)
 
 
 def test_the_scripts_are_found():
-    assert {"bench_time.py", "bench_train.py", "bench_envs.py", "reproduce.py"} <= set(SCRIPTS)
+    assert {"bench_time.py", "bench_train.py", "bench_envs.py", "reproduce.py", "hlo_update.py"} <= set(
+        SCRIPTS
+    )
+    assert "reproduce_report.py" not in SCRIPTS
 
 
 @pytest.mark.parametrize("script", SCRIPTS)

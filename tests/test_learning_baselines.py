@@ -12,6 +12,7 @@ evaluations; random = -24.41 (256 episodes). Wall times: the first with 1-2 othe
 | hasac      |    17,600 | 4,000                    |       -19.17 |       -19.52 |  29 / 57 |
 | mappo      |   400,000 | 5,000 (500 rollouts x 10 epochs) | -18.54 |       -18.06 |  26 / 47 |
 | cpig_wo_cp |    17,600 | 3,000                    |       -20.37 |       -21.00 |  33 / 76 |
+(2026-12-15, after issue 12: alpha 1 by default, cpig_wo_cp 0.1; cpig_wo_cp seed 0 -20.56.)
 | cpig_dm    |    17,600 | 3,000                    |       -20.04 |       -20.48 |  45 / 103 |
 | cpig_dpm   |    17,600 | 3,000                    |       -19.78 |       -20.91 |  46 / 71 |
 
@@ -41,7 +42,8 @@ SETTINGS = {
     "hatd3": dict(OFF_POLICY, harl_hidden=(64, 64), batch_size=128, updates_per_step=8),
     # Temperature lr 10x HARL's so that exploration anneals within the short run.
     "hasac": dict(OFF_POLICY, harl_hidden=(64, 64), batch_size=128, updates_per_step=4, hasac_alpha_lr=3e-3),
-    "cpig_wo_cp": dict(OFF_POLICY, **CPIG_NETS, batch_size=128, updates_per_step=3),
+    # alpha as config.ALGO_DEFAULTS gives w/o-CP (its MSE reference loss at CPIG's alpha = 1: -23.19 here).
+    "cpig_wo_cp": dict(OFF_POLICY, **CPIG_NETS, batch_size=128, updates_per_step=3, alpha=0.1),
     # Diffusion-QL's N = 5 denoising steps (the default 10 is twice as slow on CPU), batch 64.
     "cpig_dm": dict(OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5),
     "cpig_dpm": dict(OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5),
