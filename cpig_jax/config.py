@@ -18,6 +18,8 @@ ALGOS = ("cpig", "cpig_wo_cp", "cpig_wo_ig", "cpig_wo_sr", "cpig_dm", "cpig_dpm"
 ON_POLICY_ALGOS = ("mappo",)
 N_STEP_ALGOS = ("hatd3", "hasac")  # the learners whose TD targets read the buffer's n-step fields
 MPE_ENVS = ("navigation", "reference")
+REFERENCE_LOSSES = ("reconstruction", "consistency")  # forms of eq. 12 (cpig_jax.consistency)
+SELECTIONS = ("argmax", "softmax")  # candidate-selection rules (cpig_jax.policies.select_candidate)
 
 
 class ConfigError(ValueError):
@@ -281,10 +283,12 @@ def validate(config: Config) -> Config:
         raise ConfigError(f"dead_code_threshold={config.dead_code_threshold!r}: must be >= 0")
     if config.ref_weighting not in ("uniform", "karras"):
         raise ConfigError(f"ref_weighting={config.ref_weighting!r}: allowed: uniform, karras")
-    if config.ref_loss not in ("reconstruction", "consistency"):
-        raise ConfigError(f"ref_loss={config.ref_loss!r}: allowed: reconstruction, consistency")
-    if config.candidate_selection not in ("argmax", "softmax"):
-        raise ConfigError(f"candidate_selection={config.candidate_selection!r}: allowed: argmax, softmax")
+    if config.ref_loss not in REFERENCE_LOSSES:
+        raise ConfigError(f"ref_loss={config.ref_loss!r}: allowed: {', '.join(REFERENCE_LOSSES)}")
+    if config.candidate_selection not in SELECTIONS:
+        raise ConfigError(
+            f"candidate_selection={config.candidate_selection!r}: allowed: {', '.join(SELECTIONS)}"
+        )
     for name in ("q_norm_floor", "reference_margin"):
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:

@@ -21,7 +21,6 @@ import numpy as np
 from cpig_jax.nn import MLP, mish, normalize_features
 
 WEIGHTINGS = ("uniform", "karras")
-REFERENCE_LOSSES = ("consistency", "reconstruction")
 
 
 @dataclasses.dataclass(frozen=True)

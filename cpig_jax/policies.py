@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from cpig_jax import consistency, diffusion
-from cpig_jax.config import Config
+from cpig_jax.config import SELECTIONS, Config
 from cpig_jax.nn import MLP, normalize_features
 
 
@@ -169,9 +169,6 @@ def make_policy(config: Config, act_dim: int) -> PolicyModel:
     if config.algo == "cpig_dpm":
         return diffusion_policy(config, act_dim, "dpm")
     return consistency_policy(config, act_dim)
-
-
-SELECTIONS = ("argmax", "softmax")
 
 
 def select_candidate(candidates: jax.Array, q: jax.Array, key: jax.Array, rule: str) -> jax.Array:
