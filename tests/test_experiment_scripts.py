@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -38,3 +39,20 @@ def test_script_help_runs_from_the_repository_root_without_pythonpath(script):
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "usage:" in proc.stdout
+
+
+def test_sweep_learning_test_runs_traced_points_side_by_side():
+    """Two chunks of the HATD3 learning test's run at three points: the warm-up chunk (no update yet) is
+    the same for the two seed-0 points and differs for seed 1; after one learning chunk the actor lr
+    matters."""
+    from experiments import sweep_learning_test
+
+    points = [{}, {"seed": 1}, {"actor_lr": 3e-3}]
+    evals = sweep_learning_test.run("hatd3", {"total_steps": 3200}, points, [])
+    assert evals.shape == (2, 3) and np.all(np.isfinite(evals))
+    assert evals[0, 0] == evals[0, 2] and evals[0, 0] != evals[0, 1]
+    assert evals[1, 0] != evals[1, 2]
+    with pytest.raises(SystemExit, match="not JSON"):
+        sweep_learning_test.main(["hatd3", "--points", "[{"])
+    with pytest.raises(SystemExit, match="not sweepable"):
+        sweep_learning_test.main(["hatd3", "--set", '{"total_steps": 3200}', "--points", '[{"alpha": 1.0}]'])

@@ -19,9 +19,11 @@ evaluations; random = -24.41 (256 episodes). Wall times: the first with 1-2 othe
 (cmae: 2026-12-15, its two learners make twice HATD3's updates; wall with load ~10 on the 2 cores, 214 s of it
 compiling; seed 1 not measured.)
 
-| cmaven     |    17,600 | 2,000                    |       -22.96 |          n/a |      511 |
-(cmaven, 2026-12-15, load average ~15 on the 2 cores, 346 s of the 511 compiling; 27,200 steps: -22.28 in
-240 s. Below the margin, so its test is a strict xfail until it learns better.)
+| cmaven     |    17,600 | 2,000                    |       -23.78 |       -24.49 |      136 |
+(cmaven, 2026-12-15, idle machine: four points vmapped side by side in 136 s, 37 s of it compiling; a lone
+seed-0 run gave -22.96 in session 4, vmapped points round floats differently. Below the margin for all five
+seeds tried and every setting README.md's "CMAVEN on dense Navigation" lists, so its test is a strict xfail:
+if CMAVEN starts passing, the suite says so.)
 
 Each test (seed 0) asserts final > random + 2.5; the smallest margin seen over both seeds is 3.4.
 """
@@ -127,8 +129,9 @@ def test_cpig_dpm_learns(random_return):
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="CMAVEN beats random but not by the margin: final -22.96 vs random -24.41 (needs > -21.91) at "
-    "17,600 steps, -22.28 at 27,200 (seed 0, CPU, 2026-12-15); its Q-learning with CEM overestimates",
+    reason="CMAVEN does not clear the margin: final -23.78 / -24.49 / -24.64 / -22.86 / -23.78 (seeds 0-4) vs "
+    "random -24.41 (needs > -21.91), flat near -22 to 49,600 steps; no setting tried passes reliably "
+    "(README.md, 'CMAVEN on dense Navigation'; CPU, 2026-12-15)",
 )
 def test_cmaven_learns(random_return):
     check_learns("cmaven", random_return)
