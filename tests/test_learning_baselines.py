@@ -129,8 +129,8 @@ def test_cpig_dpm_learns(random_return):
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="CMAVEN does not clear the margin: final -23.78 / -24.49 / -24.64 / -22.86 / -23.78 (seeds 0-4) vs "
-    "random -24.41 (needs > -21.91), flat near -22 to 49,600 steps; no setting tried passes reliably "
+    reason="CMAVEN does not clear the margin: final -23.78 / -24.49 / -24.64 / -22.86 / -23.78 (seeds 0-4) "
+    "vs random -24.41 (needs > -21.91), flat near -22 to 49,600 steps; no setting tried passes reliably "
     "(README.md, 'CMAVEN on dense Navigation'; CPU, 2026-12-15)",
 )
 def test_cmaven_learns(random_return):
