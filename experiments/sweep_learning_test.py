@@ -26,8 +26,7 @@ if __package__ in (None, ""):  # run as a file: import this checkout's packages
 
 import envs  # noqa: E402
 from cpig_jax.config import Config, ConfigError, make_hparams, validate  # noqa: E402
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams  # noqa: E402
-from tests.learning_utils import random_policy_return  # noqa: E402
+from tests.learning_utils import random_policy_return, train_points  # noqa: E402
 from tests.test_learning_baselines import LAST, MARGIN, SETTINGS  # noqa: E402
 
 HPARAM_KEYS = ("gamma", "actor_lr", "critic_lr")  # SETTINGS entries the tests pass as traced values
@@ -41,15 +40,14 @@ def run(algo: str, overrides: dict, points: list[dict], metrics: list[str]) -> n
     seeds = [int(p.get("seed", 0)) for p in points]
     traced = [{k: v for k, v in p.items() if k != "seed"} for p in points]
     hparams = [make_hparams(config, **{**base, **t}) for t in traced]
-    trainer = make_trainer(config, envs.make(config.env, config.reward, **config.env_kwargs))
-    state = trainer.init_batch(seed_keys(seeds), stack_hparams(hparams))
-    start, evals = time.time(), []
-    for chunk in range(config.n_chunks):
-        state, m = trainer.train_chunk_batch(state, chunk >= config.warmup_chunks)
-        evals.append(np.asarray(m["eval_return"]))
+    start = time.time()
+
+    def show(chunk: int, m: dict) -> None:
         extra = " ".join(f"{k} {np.round(np.asarray(m[k]), 3).tolist()}" for k in metrics if k in m)
-        print(f"chunk {chunk:2d} {time.time() - start:5.0f} s eval {np.round(evals[-1], 2).tolist()} {extra}")
-    return np.array(evals)
+        evals = np.round(np.asarray(m["eval_return"]), 2).tolist()
+        print(f"chunk {chunk:2d} {time.time() - start:5.0f} s eval {evals} {extra}", flush=True)
+
+    return train_points(config, seeds, hparams, show)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,9 +2,10 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import envs
-from cpig_jax.config import Config, make_hparams
+from cpig_jax.config import Config, HParams, make_hparams
 from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
 
 
@@ -27,12 +28,20 @@ def random_policy_return(env, episodes: int = 256, seed: int = 123) -> float:
     return float(jnp.mean(jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(seed), episodes))))
 
 
-def train_evals(config: Config, seed: int = 0, **hparams: float) -> list[float]:
-    """Evaluation returns after every chunk (warm-up chunks included) of one seed."""
+def train_points(config: Config, seeds: list[int], hparams: list[HParams], on_chunk=None) -> np.ndarray:
+    """Evaluation returns [chunks, points] after every chunk (warm-up chunks included) of the points (one
+    seed and one HParams each) trained side by side, vmapped; on_chunk(chunk, metrics) sees each chunk."""
     trainer = make_trainer(config, envs.make(config.env, config.reward, **config.env_kwargs))
-    state = trainer.init_batch(seed_keys([seed]), stack_hparams([make_hparams(config, **hparams)]))
+    state = trainer.init_batch(seed_keys(seeds), stack_hparams(hparams))
     evals = []
     for chunk in range(config.n_chunks):
         state, metrics = trainer.train_chunk_batch(state, chunk >= config.warmup_chunks)
-        evals.append(float(metrics["eval_return"][0]))
-    return evals
+        evals.append(np.asarray(metrics["eval_return"]))
+        if on_chunk is not None:
+            on_chunk(chunk, metrics)
+    return np.array(evals)
+
+
+def train_evals(config: Config, seed: int = 0, **hparams: float) -> list[float]:
+    """Evaluation returns after every chunk (warm-up chunks included) of one seed."""
+    return [float(x) for x in train_points(config, [seed], [make_hparams(config, **hparams)])[:, 0]]
