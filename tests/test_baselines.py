@@ -18,7 +18,7 @@ from cpig_jax.critics import TwinCritic
 from cpig_jax.nn import MLP
 from cpig_jax.optim import adam
 from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
-from cpig_jax.types import Transition
+from cpig_jax.types import Trajectory, Transition
 from tests.toy_env import ToyEnv
 
 SMALL = dict(harl_hidden=(8, 8), mappo_hidden=(8,))
@@ -435,3 +435,40 @@ def test_paper_config_applies_harl_family_then_task_settings(env, algo, want):
     assert {k: getattr(config, k) for k in want} == want
     assert config.hasac_alpha_init == 1.0  # HARL: log alpha starts at 0
     assert paper_config(env, algo=algo, n_step=1).n_step == 1  # explicit changes win
+
+
+@pytest.mark.parametrize("bootstrap", [True, False])
+def test_mappo_truncation_bootstrap_setting(bootstrap):
+    """A one-step rollout that hits the time limit with reward 0: bootstrapping gives the return
+    gamma V(s') (not 0 for the untrained critic); with `mappo_truncation_bootstrap=false` the time limit
+    ends the return, which is then the reward, exactly 0."""
+    env = ToyEnv()
+    config = validate(
+        Config(
+            algo="mappo",
+            mappo_hidden=(8,),
+            n_envs=2,
+            mappo_rollout_length=1,
+            mappo_truncation_bootstrap=bootstrap,
+        )
+    )
+    algo = mappo.make_mappo(config, env)
+    hp = make_hparams(config)
+    learner = algo.init(jax.random.key(0), hp)
+    keys = jax.random.split(jax.random.key(1), 4)
+    shape = (1, config.n_envs)
+    traj = Trajectory(
+        obs_history=jax.random.normal(keys[0], shape + (env.n_agents, config.history_len, env.obs_dim)),
+        global_state=jax.random.normal(keys[1], shape + (env.state_dim,)),
+        actions=jnp.zeros(shape + (env.n_agents, env.act_dim)),
+        reward=jnp.zeros(shape),
+        terminal=jnp.zeros(shape, bool),
+        truncated=jnp.ones(shape, bool),
+        next_global_state=jax.random.normal(keys[2], shape + (env.state_dim,)),
+        next_obs=jax.random.normal(keys[3], shape + (env.n_agents, env.obs_dim)),
+    )
+    _, metrics = algo.update_rollout(learner, traj, jax.random.key(2), hp)
+    if bootstrap:
+        assert abs(float(metrics["return_mean"])) > 1e-6
+    else:
+        assert float(metrics["return_mean"]) == 0.0

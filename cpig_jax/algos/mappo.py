@@ -241,8 +241,11 @@ def make_mappo(config: Config, env: MultiAgentEnv) -> Algorithm:
         old_value = denormalize(learner, critic_net.apply(learner.critic, traj.global_state))  # [T, E]
         next_value = denormalize(learner, critic_net.apply(learner.critic, traj.next_global_state))
         done = jnp.logical_or(traj.terminal, traj.truncated)
+        # Without truncation bootstrapping every episode end stops the return (RESULTS.md: on sparse
+        # Navigation, bootstrapping from the never-trained final states let the values grow without bound).
+        ends_return = traj.terminal if config.mappo_truncation_bootstrap else done
         advantage = gae_advantages(
-            traj.reward, old_value, next_value, traj.terminal, done, hp.gamma, config.mappo_gae_lambda
+            traj.reward, old_value, next_value, ends_return, done, hp.gamma, config.mappo_gae_lambda
         )
         returns = advantage + old_value
         if config.mappo_value_norm:
@@ -366,6 +369,13 @@ SPEC = register(
             _S("mappo_huber_delta", 10.0, float, "Huber loss delta of the value loss [MAPPO]", positive),
             _S("mappo_grad_clip", 10.0, float, "global-norm gradient clip [MAPPO]", positive),
             _S("mappo_value_norm", True, bool, "normalise value targets by running mean/std (ValueNorm)"),
+            _S(
+                "mappo_truncation_bootstrap",
+                True,
+                bool,
+                "bootstrap V(s') at a time-limit truncation (false: the time limit ends the return, as PPO "
+                "codes with use_proper_time_limits off)",
+            ),
         ),
         traced=("actor_lr", "critic_lr"),
         defaults={
