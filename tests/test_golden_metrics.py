@@ -1,14 +1,19 @@
 """Training results unchanged by refactoring: fixed-seed tiny runs reproduce the committed metrics.csv.
 
 tests/data/issue15_golden/<name>.csv were written by the code before the issue-15 redesign (see the README
-there). Every column but wall_time must match exactly (the CSV text of float32 values): the programs are
-deterministic on CPU, so any difference means the numbers changed, not noise. The off-policy runs cover
-warm-up and learning chunks with evaluation; the MAPPO run covers the on-policy path.
+there). Every column but wall_time must match: text columns exactly, numbers to a relative 2e-3. The
+programs are deterministic on one machine, but XLA's CPU code depends on the host's vector units: on this
+project's AMD EPYC machine (no AVX-512, 2026-12-18) the runs differ from the files, written on another
+machine, in the last float32 digits at first and by up to 2.7e-4 relative after 2,000 training steps
+(HATD3's evaluation reward), so an exact match would test the CPU, not the code. A change of the
+algorithm moves these numbers by far more. The off-policy runs cover warm-up and learning chunks with
+evaluation; the MAPPO run covers the on-policy path.
 """
 
 import csv
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cpig_jax.run import main
@@ -31,6 +36,8 @@ RUNS = {
         "--eval-episodes", "2", "--n-envs", "8", "--algo", "mappo", "--set", "mappo_hidden=16,16",
         "--set", "mappo_rollout_length=25",
         "--set", "mappo_epochs=2", "--checkpoint-every", "100000",
+        # The pre-redesign run bootstrapped at time limits (MPE's default since session 6: no bootstrap).
+        "--set", "mappo_truncation_bootstrap=true",
     ],
 }  # fmt: skip
 
@@ -49,5 +56,22 @@ def test_fixed_seed_run_reproduces_the_pre_redesign_metrics(name, tmp_path, caps
     assert [r["step"] for r in now] == [r["step"] for r in golden]
     assert list(now[0]) == list(golden[0])  # the same columns in the same order
     for before, after in zip(golden, now, strict=True):
-        changed = {k: (before[k], after[k]) for k in before if before[k] != after[k]}
+        changed = {k: (before[k], after[k]) for k in before if not same(before[k], after[k])}
         assert not changed, f"step {before['step']}: {changed}"
+
+
+RTOL = 2e-3  # see the module docstring: host-dependent float32 rounding, amplified by training
+
+
+def same(before: str, after: str) -> bool:
+    """Equal CSV fields: numbers within RTOL (or both non-finite alike), anything else as text."""
+    try:
+        x, y = float(before), float(after)
+    except ValueError:
+        return before == after
+    return bool(np.isclose(x, y, rtol=RTOL, atol=1e-6, equal_nan=True))
+
+
+def test_same_allows_float32_rounding_but_not_a_changed_number():
+    assert same("5.76371431350708", "5.763713836669922") and same("nan", "nan") and same("cpig", "cpig")
+    assert not same("-0.9424", "-0.9624") and not same("1.0", "nan") and not same("cpig", "hatd3")
