@@ -428,6 +428,9 @@ def test_n_step_validation():
         ("halfcheetah_2x3", "hasac", dict(n_step=10, n_envs=20, actor_lr=1e-3, critic_lr=1e-3)),
         ("reference", "hasac", dict(n_step=20, n_envs=20, actor_lr=5e-4, critic_lr=5e-4)),
         ("hopper_3x1", "cpig", dict(n_step=1, feature_norm=False)),
+        # MAPPO's MPE code ends the return at the time limit; HARL's MAMuJoCo configs bootstrap there.
+        ("navigation", "mappo", dict(mappo_truncation_bootstrap=False, mappo_clip=0.2)),
+        ("halfcheetah_2x3", "mappo", dict(mappo_truncation_bootstrap=True, mappo_clip=0.05)),
     ],
 )
 def test_paper_config_applies_harl_family_then_task_settings(env, algo, want):

@@ -386,6 +386,9 @@ SPEC = register(
                 mappo_rollout_length=25,
                 mappo_epochs=10,
                 mappo_clip=0.2,
+                # MAPPO's MPE code ends the return at the time limit (use_proper_time_limits off): on sparse
+                # Navigation, bootstrapping there let the values grow without bound (RESULTS.md).
+                mappo_truncation_bootstrap=False,
             ),
             "mujoco": dict(
                 actor_lr=5e-4,
@@ -395,6 +398,7 @@ SPEC = register(
                 mappo_epochs=15,
                 mappo_clip=0.05,
                 mappo_hidden=(128, 128, 128),
+                mappo_truncation_bootstrap=True,  # HARL's use_proper_time_limits
             ),
         },  # fmt: skip
         rollout_length=lambda config: config.mappo_rollout_length,
