@@ -3,6 +3,7 @@ discriminator (MI) loss, the hierarchical policy's REINFORCE loss and the per-ep
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -136,6 +137,16 @@ def test_z_policy_loss_by_hand():
     assert float(grad[0, 1]) < 0.0 and float(grad[1, 0]) > 0.0
 
 
+def test_cem_init_std_keeps_the_first_round_near_the_box_centre():
+    """Against a score that pays for corners (sum |a|), one round from std 1 ends near a corner; from std
+    0.1 every sample is tanh(N(0, 0.01)), so the pick stays within |a| < tanh(0.5) (5 sigma)."""
+    corners = lambda a: jnp.sum(jnp.abs(a), axis=-1)
+    wide = cem_maximize(corners, jax.random.key(0), (16, 3), n_iters=1, init_std=1.0)
+    narrow = cem_maximize(corners, jax.random.key(0), (16, 3), n_iters=1, init_std=0.1)
+    assert float(jnp.min(jnp.abs(wide.action))) > 0.5
+    assert float(jnp.max(jnp.abs(narrow.action))) < math.tanh(0.5)
+
+
 def test_utility_readout_depends_on_z_by_its_hypernetwork():
     net = cmaven.UtilityNet(hidden=(8, 8))
     obs, act = jnp.ones((4, 5)), jnp.linspace(-1, 1, 8).reshape(4, 2)
@@ -154,6 +165,8 @@ def test_settings_are_checked():
         cmaven.CMAVENSettings(cem_elites=1)
     with pytest.raises(ValueError, match="is_clip"):
         cmaven.CMAVENSettings(is_clip=0.0)
+    with pytest.raises(ValueError, match="cem_init_std"):
+        cmaven.CMAVENSettings(cem_init_std=0.0)
 
 
 # ----- the learner's mechanisms (tiny networks, the toy env's sizes) -----
@@ -245,10 +258,30 @@ def test_the_mi_term_trains_the_utilities_through_their_q_values():
     )
 
 
-def test_updates_fit_q_tot_to_terminal_rewards_and_move_pi_z_to_the_better_latent():
+def test_twin_sets_are_separate_and_the_target_is_their_minimum():
+    """twin_q: a second utility + mixer set from its own keys, both copied to the targets; the target
+    Q_tot is the element-wise minimum of the two sets' (clipped double Q), and one set alone is itself."""
+    env, f, hp, learner = tiny_learner(dataclasses.replace(TINY, twin_q=True))
+    assert set(learner.q_target) == {"utility", "mixer", "utility2", "mixer2"}
+    first, second = learner.q_params["utility"], learner.q_params["utility2"]
+    differ = jax.tree.map(lambda a, b: not np.allclose(a, b), first, second)
+    assert any(jax.tree.leaves(differ))  # kernels from other keys (biases both start at 0)
+    batch = hand_batch(env, jnp.arange(64) % 2, jnp.zeros(64))
+    args = (batch.next_obs, batch.actions, batch.next_global_state, batch.latent.z)
+    q1 = cmaven.mixed_q(f.nets, learner.q_target["utility"], learner.q_target["mixer"], *args)
+    q2 = cmaven.mixed_q(f.nets, learner.q_target["utility2"], learner.q_target["mixer2"], *args)
+    assert np.any(q1 < q2) and np.any(q2 < q1)  # the minimum picks from both
+    np.testing.assert_allclose(cmaven.clipped_q_tot(f.nets, learner.q_target, *args), jnp.minimum(q1, q2))
+    one = {"utility": learner.q_target["utility"], "mixer": learner.q_target["mixer"]}
+    np.testing.assert_allclose(cmaven.clipped_q_tot(f.nets, one, *args), q1)
+
+
+@pytest.mark.parametrize("twin_q", [False, True])
+def test_updates_fit_q_tot_to_terminal_rewards_and_move_pi_z_to_the_better_latent(twin_q):
     """On a fixed batch of terminal steps where z = 0 earned +1 and z = 1 earned -1: the TD loss falls
-    (Q_tot -> r), the discriminator learns z and pi_z(z = 0 | s_0) rises from about 1/2."""
-    env, f, hp, learner = tiny_learner()
+    (Q_tot -> r; with twin sets, both sets' losses summed), the discriminator learns z and pi_z(z = 0 | s_0)
+    rises from about 1/2."""
+    env, f, hp, learner = tiny_learner(dataclasses.replace(TINY, twin_q=twin_q))
     z_index = jnp.arange(64) % 2
     batch = hand_batch(env, z_index, jnp.where(z_index == 0, 1.0, -1.0))
     update = jax.jit(f.update)

@@ -19,13 +19,13 @@ evaluations; random = -24.41 (256 episodes). Wall times: the first with 1-2 othe
 (cmae: 2026-12-15, its two learners make twice HATD3's updates; wall with load ~10 on the 2 cores, 214 s of it
 compiling; seed 1 not measured.)
 
-| cmaven     |    17,600 | 2,000                    |       -23.78 |       -24.49 |      136 |
-(cmaven, 2026-12-15, idle machine: four points vmapped side by side in 136 s, 37 s of it compiling; a lone
-seed-0 run gave -22.96 in session 4, vmapped points round floats differently. Below the margin for all five
-seeds tried and every setting README.md's "CMAVEN on dense Navigation" lists, so its test is a strict xfail:
-if CMAVEN starts passing, the suite says so.)
+| cmaven     |    17,600 | 4,000                    |       -21.12 |       -21.43 |      157 |
+(cmaven, 2026-12-18, twin utility + mixer sets and 4 updates per iteration: seeds 0-7 -21.12, -21.43,
+-20.94, -20.98, -20.77, -21.32, -20.09, -20.96 vmapped side by side; the lone seed-0 test run passes in 157 s with one other job. With one
+set or 2 updates per iteration it stayed below the margin: README.md, "CMAVEN on dense Navigation".)
 
-Each test (seed 0) asserts final > random + 2.5; the smallest margin seen over both seeds is 3.4.
+Each test (seed 0) asserts final > random + 2.5; the smallest margin seen over both seeds is 3.4 (CMAVEN's:
+2.98).
 """
 
 from __future__ import annotations
@@ -56,10 +56,11 @@ SETTINGS = {
     # Diffusion-QL's N = 5 denoising steps (the default 10 is twice as slow on CPU), batch 64.
     "cpig_dm": dict(OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5),
     "cpig_dpm": dict(OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5),
-    # CMAVEN: 64-wide utilities, batch 64, 2 updates per iteration, CEM 32 samples / 4 elites (FACMAC's
-    # 64 / 6 cost twice as much on CPU), the mixer's small weight-hypernetwork init (the default).
+    # CMAVEN: 64-wide utilities, batch 64, 4 updates per iteration, CEM 32 samples / 4 elites (FACMAC's
+    # 64 / 6 cost twice as much on CPU), twin utility + mixer sets and the mixer's small weight-hypernetwork
+    # init (the defaults).
     "cmaven": dict(
-        OFF_POLICY, cmaven_hidden=(64, 64), batch_size=64, updates_per_step=2, cmaven_cem_samples=32,
+        OFF_POLICY, cmaven_hidden=(64, 64), batch_size=64, updates_per_step=4, cmaven_cem_samples=32,
         cmaven_cem_elites=4,
     ),
     # HATD3's settings (its task learner makes the same updates as HATD3's test); the exploration probability
@@ -127,12 +128,6 @@ def test_cpig_dpm_learns(random_return):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="CMAVEN does not clear the margin: final -23.78 / -24.49 / -24.64 / -22.86 / -23.78 (seeds 0-4) "
-    "vs random -24.41 (needs > -21.91), flat near -22 to 49,600 steps; no setting tried passes reliably "
-    "(README.md, 'CMAVEN on dense Navigation'; CPU, 2026-12-15)",
-)
 def test_cmaven_learns(random_return):
     check_learns("cmaven", random_return)
 

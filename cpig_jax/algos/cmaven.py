@@ -11,7 +11,10 @@
 - QMIX's monotonic mixer of the utilities (`mixing.py`), its hypernetworks reading [s, z] (MAVEN's noise
   mixer); TD learning of Q_tot against target networks: y = r + gamma (1 - terminal) Q_tot'(s', a'; z) with
   double Q-learning (MAVEN's `double_q`): a' the CEM-greedy actions of the ONLINE utilities at s', valued by
-  the target utilities and mixer; the same z (z is fixed within the episode).
+  the target utilities and mixer; the same z (z is fixed within the episode). By default two utility +
+  mixer sets fit the same target y = r + gamma (1 - terminal) min(Q_tot'_1, Q_tot'_2) (`twin_q`, clipped
+  double Q as TD3 / QT-Opt: CEM-maximised targets overestimate; a choice not in MAVEN or FACMAC); set 1
+  acts and feeds the MI term.
 - MAVEN's mutual-information term: a variational discriminator q_psi(z | sigma_t) on the per-step summary
   sigma_t = [s_t, softmax over P probe actions of Q_i(o_i, a_p; z) for every agent]: MAVEN's non-recurrent
   discriminator reads [s_t, softmax_a Q_i(o_i, a; z)] over the discrete actions; the probes (the centre of
@@ -31,6 +34,7 @@ utilities read z, the REINFORCE update reads s_0 and the behaviour log-probabili
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -75,10 +79,16 @@ class CMAVENSettings:
     cem_samples: int = 64  # FACMAC CEM: N = 64
     cem_elites: int = 6  # Ne = 6
     cem_iters: int = 2  # maxits = 2
+    cem_init_std: float = 1.0  # std of CEM's first pre-tanh Gaussian (FACMAC: 1)
     mi_weight: float = 1.0  # MAVEN mi_loss (noisemix configs: 1)
     entropy_coef: float = 0.001  # MAVEN entropy_scaling of the hierarchical policy
     is_clip: float = 1.0  # truncation of pi_z / mu_z (choice)
     grad_clip: float = 10.0  # MAVEN / PyMARL grad_norm_clip
+    # Clipped double Q over two utility + mixer sets (QT-Opt's remedy for targets maximised by CEM; TD3's
+    # min): y uses min(Q_tot'_1, Q_tot'_2) at the online set 1's CEM-greedy a'; set 1 acts (choice, not in
+    # MAVEN or FACMAC). With one set, Q_tot diverged upward at 4-8 updates per step on dense Navigation and
+    # CMAVEN stayed near random (README.md, "CMAVEN on dense Navigation").
+    twin_q: bool = True
 
     def __post_init__(self) -> None:
         check_cem_sizes(self.cem_samples, self.cem_elites, self.cem_iters)
@@ -94,7 +104,7 @@ class CMAVENSettings:
         for name in ("mi_weight", "entropy_coef"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"cmaven {name}={getattr(self, name)!r}: must be >= 0")
-        for name in ("is_clip", "grad_clip", "mixer_init_scale"):
+        for name in ("is_clip", "grad_clip", "mixer_init_scale", "cem_init_std"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"cmaven {name}={getattr(self, name)!r}: must be > 0")
 
@@ -235,17 +245,38 @@ def greedy_actions(
     action [..., n, A] and value [..., n] (the utilities there)."""
     shape = obs.shape[:-1] + (action_mask.shape[-1],)
     score = lambda a: agent_utilities(nets.utility, utility_params, obs, a * action_mask, z)
-    result = cem_maximize(score, key, shape, s.cem_samples, s.cem_elites, s.cem_iters)
+    result = cem_maximize(score, key, shape, s.cem_samples, s.cem_elites, s.cem_iters, s.cem_init_std)
     return result._replace(action=result.action * action_mask)
 
 
+def mixed_q(nets: Networks, utility, mixer, obs, actions, global_state, z) -> jax.Array:
+    """Q_tot(s, a; z) of one utility + mixer set: obs [B, n, O], actions [B, n, A], global_state [B, S],
+    z [B, K] -> [B]."""
+    q = agent_utilities(nets.utility, utility, obs, actions, z)  # [B, n]
+    return nets.mixer.apply(mixer, q, jnp.concatenate([global_state, z], axis=-1))
+
+
+def q_sets(params: dict) -> list[tuple[str, str]]:
+    """The (utility, mixer) key pairs present in params: one set, or two with twin_q."""
+    return [("utility", "mixer")] + ([("utility2", "mixer2")] if "utility2" in params else [])
+
+
+def clipped_q_tot(nets: Networks, params: dict, obs, actions, global_state, z) -> jax.Array:
+    """Q_tot of the one set, or the smaller of the twin sets' (clipped double Q: TD3, QT-Opt) -> [B]."""
+    q_tots = [mixed_q(nets, params[u], params[m], obs, actions, global_state, z) for u, m in q_sets(params)]
+    return functools.reduce(jnp.minimum, q_tots)
+
+
 def q_loss(nets: Networks, q_params: dict, batch, z: jax.Array, target: jax.Array, mi_weight: float):
-    """The agents' objective: TD loss of the mixed Q_tot(s, a; z) toward y plus `mi_weight` times the
-    discriminator's cross-entropy on sigma_t (MAVEN's `loss + mi_loss * discrim_loss`).
-    Returns (loss, (td, mi, mean Q_tot))."""
-    q = agent_utilities(nets.utility, q_params["utility"], batch.obs, batch.actions, z)  # [B, n]
-    q_tot = nets.mixer.apply(q_params["mixer"], q, jnp.concatenate([batch.global_state, z], axis=-1))
-    td = jnp.mean(jnp.square(q_tot - jax.lax.stop_gradient(target)))
+    """The agents' objective: TD loss of the mixed Q_tot(s, a; z) toward y (summed over the twin sets when
+    there are two) plus `mi_weight` times the discriminator's cross-entropy on sigma_t of set 1 (MAVEN's
+    `loss + mi_loss * discrim_loss`). Returns (loss, (td, mi, mean Q_tot of set 1))."""
+    target = jax.lax.stop_gradient(target)
+    q_tots = [
+        mixed_q(nets, q_params[u], q_params[m], batch.obs, batch.actions, batch.global_state, z)
+        for u, m in q_sets(q_params)
+    ]
+    td = sum(jnp.mean(jnp.square(q_tot - target)) for q_tot in q_tots)
     n_agents, act_dim = batch.actions.shape[-2:]
     probes = probe_actions(act_dim)
     probes = jnp.broadcast_to(
@@ -256,7 +287,7 @@ def q_loss(nets: Networks, q_params: dict, batch, z: jax.Array, target: jax.Arra
     mi = discriminator_loss(
         nets.discriminator.apply(q_params["discriminator"], sigma), jnp.argmax(z, axis=-1)
     )
-    return td + mi_weight * mi, (td, mi, jnp.mean(q_tot))
+    return td + mi_weight * mi, (td, mi, jnp.mean(q_tots[0]))
 
 
 class CMAVENFunctions(NamedTuple):
@@ -288,9 +319,17 @@ def make_cmaven_functions(s: CMAVENSettings, env: MultiAgentEnv) -> CMAVENFuncti
         discriminator = nets.discriminator.init(discrim_key, jnp.zeros((1, state_dim + n_agents * n_probes)))
         z_policy = nets.z_policy.init(z_key, jnp.zeros((1, state_dim)))
         q_params = {"utility": utility, "mixer": mixer, "discriminator": discriminator}
+        if s.twin_q:  # a second set from its own keys
+            utility2_key, mixer2_key = jax.random.split(jax.random.fold_in(key, 1))
+            q_params["utility2"] = jax.vmap(
+                lambda kk: nets.utility.init(kk, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)), z0)
+            )(jax.random.split(utility2_key, n_agents))
+            q_params["mixer2"] = nets.mixer.init(
+                mixer2_key, jnp.zeros((1, n_agents)), jnp.zeros((1, state_dim + k))
+            )
         return CMAVENLearner(
             q_params=q_params,
-            q_target={"utility": utility, "mixer": mixer},
+            q_target={name: q_params[name] for pair in q_sets(q_params) for name in pair},
             z_policy=z_policy,
             q_opt=init_opt(tx, q_params, hp.critic_lr),
             z_opt=init_opt(tx, z_policy, hp.actor_lr),
@@ -324,9 +363,9 @@ def make_cmaven_functions(s: CMAVENSettings, env: MultiAgentEnv) -> CMAVENFuncti
         next_actions = greedy_actions(
             nets, s, learner.q_params["utility"], batch.next_obs, z, action_mask, key
         ).action
-        next_q = agent_utilities(nets.utility, learner.q_target["utility"], batch.next_obs, next_actions, z)
-        next_state = jnp.concatenate([batch.next_global_state, z], axis=-1)
-        next_q_tot = nets.mixer.apply(learner.q_target["mixer"], next_q, next_state)
+        next_q_tot = clipped_q_tot(
+            nets, learner.q_target, batch.next_obs, next_actions, batch.next_global_state, z
+        )
         target = td_target(batch.reward, batch.terminal, next_q_tot, hp.gamma)
         loss = lambda p: q_loss(nets, p, batch, z, target, s.mi_weight)
         grads, (td, mi, q_tot_mean) = jax.grad(loss, has_aux=True)(learner.q_params)
@@ -343,7 +382,7 @@ def make_cmaven_functions(s: CMAVENSettings, env: MultiAgentEnv) -> CMAVENFuncti
         (z_pl, z_entropy), z_grads = jax.value_and_grad(z_loss, has_aux=True)(learner.z_policy)
         z_updates, z_opt = tx.update(z_grads, learner.z_opt, learner.z_policy)
         z_policy = jax.tree.map(jnp.add, learner.z_policy, z_updates)
-        online = {"utility": q_params["utility"], "mixer": q_params["mixer"]}
+        online = {name: q_params[name] for name in learner.q_target}
         learner = CMAVENLearner(
             q_params=q_params,
             q_target=tree_ema(learner.q_target, online, 1.0 - hp.tau),
@@ -451,6 +490,13 @@ SPEC = register(
             ),
             Setting("cmaven_cem_iters", _DEFAULT.cem_iters, int, "CEM rounds [FACMAC]", positive_int),
             Setting(
+                "cmaven_cem_init_std",
+                _DEFAULT.cem_init_std,
+                float,
+                "std of CEM's first pre-tanh Gaussian [FACMAC: 1]",
+                positive,
+            ),
+            Setting(
                 "cmaven_mi_weight",
                 _DEFAULT.mi_weight,
                 float,
@@ -469,6 +515,12 @@ SPEC = register(
             ),
             Setting(
                 "cmaven_grad_clip", _DEFAULT.grad_clip, float, "global-norm gradient clip [MAVEN]", positive
+            ),
+            Setting(
+                "cmaven_twin_q",
+                _DEFAULT.twin_q,
+                bool,
+                "clipped double Q over two utility + mixer sets (choice)",
             ),
         ),
         traced=("actor_lr", "critic_lr", "tau", "exploration_noise"),
