@@ -21,8 +21,9 @@ compiling; seed 1 not measured.)
 
 | cmaven     |    17,600 | 4,000                    |       -21.12 |       -21.43 |      157 |
 (cmaven, 2026-12-18, twin utility + mixer sets and 4 updates per iteration: seeds 0-7 -21.12, -21.43,
--20.94, -20.98, -20.77, -21.32, -20.09, -20.96 vmapped side by side; the lone seed-0 test run passes in 157 s with one other job. With one
-set or 2 updates per iteration it stayed below the margin: README.md, "CMAVEN on dense Navigation".)
+-20.94, -20.98, -20.77, -21.32, -20.09, -20.96 vmapped side by side; the lone seed-0 test run passes in
+157 s with one other job. With one set or 2 updates per iteration it stayed below the margin: README.md,
+"CMAVEN on dense Navigation".)
 
 Each test (seed 0) asserts final > random + 2.5; the smallest margin seen over both seeds is 3.4 (CMAVEN's:
 2.98).
