@@ -56,3 +56,29 @@ def test_sweep_learning_test_runs_traced_points_side_by_side():
         sweep_learning_test.main(["hatd3", "--points", "[{"])
     with pytest.raises(SystemExit, match="not sweepable"):
         sweep_learning_test.main(["hatd3", "--set", '{"total_steps": 3200}', "--points", '[{"alpha": 1.0}]'])
+
+
+def test_coverage_counts_the_distinct_cells_of_the_written_rows_only():
+    """cells_visited against a direct count (a Python set of SimHash codes) on a hand-made buffer whose last
+    rows are unwritten (they hold states of new cells that must not count); on-policy methods are refused
+    before anything compiles."""
+    import jax
+    import jax.numpy as jnp
+
+    from cpig_jax import simhash
+    from experiments import coverage
+
+    hasher = simhash.make_simhash(((0,), (0, 1)), 2, 4, jax.random.key(0))
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(6, 3, 2)).astype(np.float32)  # [C=6, E=3, S=2]
+    states[4:] = 6.0 * np.sign(states[4:])  # far out: cells the first rows do not reach
+    codes = np.asarray(simhash.codes(hasher, jnp.asarray(states)))  # [6, 3, P]
+    direct = lambda n: [len(set(codes[:n, :, p].ravel().tolist())) for p in range(2)]
+    assert sum(direct(6)) > sum(direct(4))  # the unwritten rows would add cells
+    for size in (4, 6):
+        got = np.asarray(coverage.cells_visited(hasher, jnp.asarray(states), jnp.asarray(size)))
+        assert got.tolist() == direct(size)
+    with pytest.raises(SystemExit, match="mappo: on-policy"):
+        coverage.main(["--algos", "mappo", "--out", "unused"])
+    with pytest.raises(SystemExit, match="algo='nope': unknown; allowed: cpig"):
+        coverage.main(["--algos", "nope", "--out", "unused"])
