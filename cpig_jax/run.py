@@ -548,25 +548,9 @@ def finish(plan: Plan, rows: list[dict[str, Any]]) -> None:
     print(f"outputs in {plan.out}", flush=True)
 
 
-def use_sync_cpu_dispatch() -> None:
-    """Run CPU computations inline instead of asynchronously (`jax_cpu_enable_async_dispatch`).
-
-    Twice on this project's 2-core machine (2026-12-15 and 2026-12-18) a CPU run hung for good at 0 % CPU
-    while another JAX process was busy: gdb showed the main thread in `tsl::BlockUntilReady` on a chunk's
-    output buffer with every XLA worker thread idle, a completion that never came (open upstream:
-    jax-ml/jax#25861, CPU hangs with async dispatch; disabling it is the workaround given there). The
-    trainer dispatches one jitted chunk at a time and reads its metrics right away, so inline execution
-    costs nothing here. The flag is read when the CPU client is made, so this only takes effect before the
-    first computation of the process (a `python -m cpig_jax.run` process; not inside a test session that
-    already computed). GPU backends ignore it.
-    """
-    jax.config.update("jax_cpu_enable_async_dispatch", False)
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
-    use_sync_cpu_dispatch()
     try:
         plan = plan_resume(args) if args.resume else plan_fresh(args, datetime.datetime.now())
         trainer, keys, hparams, info = prepare(plan)
