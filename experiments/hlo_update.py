@@ -25,6 +25,7 @@ import envs  # noqa: E402
 from cpig_jax.algos import make_algorithm  # noqa: E402
 from cpig_jax.buffer import make_replay_buffer  # noqa: E402
 from cpig_jax.config import make_hparams  # noqa: E402
+from cpig_jax.trainer import latent_shapes  # noqa: E402
 from experiments.bench_time import iteration_config  # noqa: E402
 
 PATTERNS = {
@@ -51,7 +52,10 @@ def update_hlo(env_name: str, algo_name: str, n_seeds: int = 1) -> str:
     config = iteration_config(env_name, algo_name, "default", None, 100, False)
     env = envs.make(config.env, config.reward, **config.env_kwargs)
     algo = make_algorithm(config, env)
-    buffer = make_replay_buffer(env, config.buffer_size, config.n_envs, config.history_len, config.n_step)
+    latent = latent_shapes(algo, env, config)  # the episode latent CMAVEN / CMAE store with each step
+    buffer = make_replay_buffer(
+        env, config.buffer_size, config.n_envs, config.history_len, config.n_step, latent
+    )
     hp = make_hparams(config)
     batch = jax.eval_shape(
         lambda: buffer.sample(buffer.init(), jax.random.key(0), config.batch_size, hp.gamma)
