@@ -37,22 +37,13 @@ import jax.numpy as jnp  # noqa: E402
 
 import envs  # noqa: E402
 from cpig_jax import simhash  # noqa: E402
-from cpig_jax.algos import registry  # noqa: E402
+from cpig_jax.algos import cmae, registry  # noqa: E402
 from cpig_jax.cli_config import resolve  # noqa: E402
 from cpig_jax.config import ConfigError, make_hparams, paper_config  # noqa: E402
 from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams  # noqa: E402
 from experiments.reproduce import SCALES  # noqa: E402
 
 DEFAULT_ALGOS = ("cpig", "hatd3", "hasac", "cmae", "cmaven")
-
-
-def coverage_hash(env_name: str, env) -> simhash.SimHash:
-    """CMAE's default hash of this env's global state (its settings' defaults, its hash seed)."""
-    c = paper_config(env_name, algo="cmae")
-    projections = simhash.default_projections(env.state_dim)
-    return simhash.make_simhash(
-        projections, env.state_dim, c.cmae_hash_bits, jax.random.key(c.cmae_hash_seed), c.cmae_hash_scale
-    )
 
 
 def cells_visited(hasher: simhash.SimHash, states: jax.Array, size: jax.Array) -> jax.Array:
@@ -111,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         raise SystemExit(f"coverage: {err}") from None
     env = envs.make(args.env, args.reward)
-    hasher = coverage_hash(args.env, env)
+    hasher = cmae.make_hasher(paper_config(args.env, algo="cmae"), env)  # CMAE's defaults and hash seed
     single = np.array([len(q) == 1 for q in simhash.default_projections(env.state_dim)])
     rows, finals = [], {}
     for algo, config in configs.items():
@@ -122,8 +113,8 @@ def main(argv: list[str] | None = None) -> int:
             for i, seed in enumerate(seeds):
                 values = dict(pair_cells=float(pair[i]), single_cells=float(one[i]))
                 rows.append(dict(algo=algo, step=step, seed=seed, **values, eval_return=float(evals[i])))
-            finals[algo] = (step, cells, evals, time.time() - start)
             wall = time.time() - start
+            finals[algo] = (step, cells, evals, wall)
             print(f"{algo} step {step:,}: pair cells {pair.round(1).tolist()} eval {evals.round(3).tolist()} "
                   f"({wall:.0f} s)", flush=True)  # fmt: skip
 

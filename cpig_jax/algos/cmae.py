@@ -109,13 +109,18 @@ class CMAEParts(NamedTuple):
     hasher: simhash.SimHash
 
 
-def make_cmae_parts(config, env) -> CMAEParts:
-    """CMAE's functions; settings `cmae_*` (README, Algorithms) plus HATD3's for both learners."""
+def make_hasher(config, env) -> simhash.SimHash:
+    """CMAE's SimHash of the env's global state over its restricted spaces (settings `cmae_hash_*`)."""
     projections = simhash.default_projections(env.state_dim)
-    hasher = simhash.make_simhash(
+    return simhash.make_simhash(
         projections, env.state_dim, config.cmae_hash_bits, jax.random.key(config.cmae_hash_seed),
         config.cmae_hash_scale,
     )  # fmt: skip
+
+
+def make_cmae_parts(config, env) -> CMAEParts:
+    """CMAE's functions; settings `cmae_*` (README, Algorithms) plus HATD3's for both learners."""
+    hasher = make_hasher(config, env)
     n_proj, n_bits = hasher.n_projections, hasher.n_bits
     goal_dim = n_proj + n_bits
     task_algo = make_hatd3(config, env)

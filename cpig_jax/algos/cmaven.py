@@ -308,25 +308,22 @@ def make_cmaven_functions(s: CMAVENSettings, env: MultiAgentEnv) -> CMAVENFuncti
 
     tx = adam(s.grad_clip)  # utilities + mixer + discriminator (critic_lr), pi_z (actor_lr)
 
+    def init_set(utility_key: jax.Array, mixer_key: jax.Array) -> tuple[dict, dict]:
+        """One utility + mixer set: per-agent utilities (stacked on the agent axis) and the mixer."""
+        inputs = (jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)), jnp.zeros((1, k)))
+        utility = jax.vmap(lambda kk: nets.utility.init(kk, *inputs))(jax.random.split(utility_key, n_agents))
+        mixer = nets.mixer.init(mixer_key, jnp.zeros((1, n_agents)), jnp.zeros((1, state_dim + k)))
+        return utility, mixer
+
     def init(key: jax.Array, hp: HParams) -> CMAVENLearner:
         utility_key, mixer_key, discrim_key, z_key = jax.random.split(key, 4)
-        z0 = jnp.zeros((1, k))
-        utility = jax.vmap(
-            lambda kk: nets.utility.init(kk, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)), z0)
-        )(jax.random.split(utility_key, n_agents))
-        mixer = nets.mixer.init(mixer_key, jnp.zeros((1, n_agents)), jnp.zeros((1, state_dim + k)))
+        utility, mixer = init_set(utility_key, mixer_key)
         n_probes = probe_actions(act_dim).shape[0]
         discriminator = nets.discriminator.init(discrim_key, jnp.zeros((1, state_dim + n_agents * n_probes)))
         z_policy = nets.z_policy.init(z_key, jnp.zeros((1, state_dim)))
         q_params = {"utility": utility, "mixer": mixer, "discriminator": discriminator}
         if s.twin_q:  # a second set from its own keys
-            utility2_key, mixer2_key = jax.random.split(jax.random.fold_in(key, 1))
-            q_params["utility2"] = jax.vmap(
-                lambda kk: nets.utility.init(kk, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)), z0)
-            )(jax.random.split(utility2_key, n_agents))
-            q_params["mixer2"] = nets.mixer.init(
-                mixer2_key, jnp.zeros((1, n_agents)), jnp.zeros((1, state_dim + k))
-            )
+            q_params["utility2"], q_params["mixer2"] = init_set(*jax.random.split(jax.random.fold_in(key, 1)))
         return CMAVENLearner(
             q_params=q_params,
             q_target={name: q_params[name] for pair in q_sets(q_params) for name in pair},
