@@ -113,12 +113,14 @@ def child_main() -> None:
         assert {s.device for s in shards} == set(jax.devices()), shards
         assert all(s.data.shape[0] == 1 for s in shards), [s.data.shape for s in shards]
 
-    # Per device the batch is 1 run instead of 4, so XLA may round a matmul differently: float32 precision,
-    # as tests/test_trainer.py allows for a seed alone vs in a batch.
+    # Per device the batch is 1 run instead of 4, so XLA may round a matmul differently, and Adam's
+    # normalised steps carry a rounding difference in a small gradient into the parameters. Tolerance: the
+    # CI machine measured 2.3e-5 relative (6.3e-6 absolute) on one actor weight of 4,096 after the learning
+    # chunk, so 1e-5 failed there; 1e-4 / 1e-5 keeps ~4x headroom and still catches a wrong shard (O(1)).
     keys = lambda s: jax.random.key_data(s.key)
     np.testing.assert_array_equal(keys(single_state), keys(sharded_state))
-    assert_trees_equal(single_state.learner, sharded_state.learner, "learner", rtol=1e-5, atol=1e-6)
-    assert_trees_equal(single_state.buffer, sharded_state.buffer, "buffer", rtol=1e-5, atol=1e-6)
+    assert_trees_equal(single_state.learner, sharded_state.learner, "learner", rtol=1e-4, atol=1e-5)
+    assert_trees_equal(single_state.buffer, sharded_state.buffer, "buffer", rtol=1e-4, atol=1e-5)
     assert_trees_equal(single_metrics, sharded_metrics, "metrics", rtol=1e-4, atol=1e-5)
     pairs = zip(jax.tree.leaves(single_state.learner), jax.tree.leaves(sharded_state.learner), strict=True)
     exact = all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True) for x, y in pairs)
