@@ -18,7 +18,7 @@ def test_bench_time_smoke():
         **os.environ,
         "JAX_PLATFORMS": "cpu",
         "PYTHONPATH": REPO,
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+        "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2",
     }
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
