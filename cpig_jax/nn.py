@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def mish(x: jax.Array) -> jax.Array:
@@ -42,6 +44,47 @@ def normalize_features(x: jax.Array, enabled: bool) -> jax.Array:
     (no parameters) otherwise, so a network without it keeps its parameter tree exactly.
     """
     return nn.LayerNorm(name="input_norm")(x) if enabled else x
+
+
+def orthonormalize_columns(z: jax.Array) -> jax.Array:
+    """Q of the reduced QR of z [m, n] (m >= n) whose R has a positive diagonal, by classical Gram-Schmidt
+    applied twice per column (CGS2: orthogonal to float32 rounding), without LAPACK.
+
+    The same Q as `q * sign(diag(r))` from `jnp.linalg.qr(z)`, which is what `jax.random.orthogonal` and
+    flax's orthogonal initializer compute. Written by hand because jaxlib 0.10's CPU QR kernel
+    (`lapack_sgeqrf_ffi`) splits a batch over XLA's intra-op thread pool from inside a pool thread and
+    waits for it: when as many QRs run at once as the pool has threads (2 on a 2-core machine: the seeds-
+    vmapped init of two orthogonally initialised layers), every thread waits and the program hangs for
+    good (seen in gdb, README "Checkpoints, resume and stopping").
+    """
+    m, n = z.shape
+    if m < n:
+        raise ValueError(f"orthonormalize_columns needs rows >= columns, got shape {z.shape}")
+
+    def column(j, q):
+        a = jax.lax.dynamic_index_in_dim(z, j, axis=1, keepdims=False)
+        v = a - q @ (q.T @ a)  # q's columns j.. are still zero
+        v = v - q @ (q.T @ v)
+        return jax.lax.dynamic_update_index_in_dim(q, v / jnp.linalg.norm(v), j, axis=1)
+
+    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(z))
+
+
+def orthogonal(scale: float = 1.0, column_axis: int = -1) -> Callable[..., jax.Array]:
+    """Drop-in for `nn.initializers.orthogonal(scale, column_axis)`: the same normal draws and the same
+    matrix (to float32 rounding), orthonormalised by `orthonormalize_columns` instead of LAPACK's QR."""
+
+    def init(key: jax.Array, shape: tuple[int, ...], dtype=jnp.float32) -> jax.Array:
+        if len(shape) < 2:
+            raise ValueError(f"orthogonal initializer needs a shape of rank >= 2, got {shape}")
+        n_rows, n_cols = math.prod(shape) // shape[column_axis], shape[column_axis]
+        z = jax.random.normal(key, (max(n_rows, n_cols), min(n_rows, n_cols)), dtype)
+        q = orthonormalize_columns(z)
+        q = q.T if n_rows < n_cols else q
+        q = jnp.moveaxis(q.reshape(tuple(np.delete(shape, column_axis)) + (n_cols,)), -1, column_axis)
+        return jnp.asarray(scale, dtype) * q
+
+    return init
 
 
 class MLP(nn.Module):

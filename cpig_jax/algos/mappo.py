@@ -31,6 +31,7 @@ from cpig_jax.algos.registry import (
     widths,
 )
 from cpig_jax.config import Config, ConfigError, HParams
+from cpig_jax.nn import orthogonal
 from cpig_jax.optim import adam, init_opt
 from envs.core import MultiAgentEnv
 
@@ -149,8 +150,8 @@ class GaussianActor(nn.Module):
     def __call__(self, obs):
         x = obs
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)))(x))
-        mean = nn.Dense(self.act_dim, kernel_init=nn.initializers.orthogonal(0.01))(x)
+            x = nn.relu(nn.Dense(width, kernel_init=orthogonal(math.sqrt(2.0)))(x))
+        mean = nn.Dense(self.act_dim, kernel_init=orthogonal(0.01))(x)
         std_logit = self.param("std_logit", nn.initializers.zeros, (self.act_dim,))
         return mean, jnp.broadcast_to(STD_SCALE * jax.nn.sigmoid(std_logit), mean.shape)
 
@@ -164,8 +165,8 @@ class ValueNet(nn.Module):
     def __call__(self, state):
         x = state
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)))(x))
-        return nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(x)[..., 0]
+            x = nn.relu(nn.Dense(width, kernel_init=orthogonal(math.sqrt(2.0)))(x))
+        return nn.Dense(1, kernel_init=orthogonal(1.0))(x)[..., 0]
 
 
 @struct.dataclass

@@ -48,6 +48,7 @@ from cpig_jax.algos.registry import (
     unit_closed,
 )
 from cpig_jax.config import Config, ConfigError, HParams
+from cpig_jax.nn import orthogonal
 from cpig_jax.optim import adam, init_opt
 from envs.core import MultiAgentEnv
 
@@ -76,7 +77,7 @@ def attend(query: jax.Array, key: jax.Array, value: jax.Array, mask: jax.Array |
 
 
 def _dense(width: int, gain: float, name: str | None = None) -> nn.Dense:
-    init = nn.initializers.orthogonal(gain)
+    init = orthogonal(gain)
     return nn.Dense(width, kernel_init=init, bias_init=nn.initializers.zeros, name=name)
 
 
