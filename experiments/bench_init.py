@@ -13,7 +13,6 @@ Usage: python experiments/bench_init.py [--algos mappo,mat] [--envs navigation,h
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
 import time
@@ -39,9 +38,10 @@ def child(algo: str, env_name: str, init: str, seeds: int, repeats: int) -> None
     trainer = make_trainer(paper_config(env_name, algo=algo), envs.make(env_name))
     hparams = stack_hparams([make_hparams(trainer.config)] * seeds)
     start = time.perf_counter()
-    compiled = trainer.init_batch.lower(seed_keys(list(range(seeds))), hparams).compile()
+    keys = seed_keys(list(range(seeds)))
+    compiled = trainer.init_batch.lower(keys, hparams).compile()
     compile_s = time.perf_counter() - start
-    jax.block_until_ready(compiled(seed_keys(list(range(seeds))), hparams))
+    jax.block_until_ready(compiled(keys, hparams))
     start = time.perf_counter()
     for i in range(repeats):
         jax.block_until_ready(compiled(seed_keys(list(range(i, i + seeds))), hparams))
@@ -55,7 +55,7 @@ def measure(algo: str, env_name: str, init: str, args: argparse.Namespace) -> st
     cmd += ["--seeds", str(args.seeds), "--repeats", str(args.repeats)]
     head = f"| {algo} | {env_name} | {init} | {args.seeds} |"
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout_s, env=os.environ)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout_s)
     except subprocess.TimeoutExpired:
         return f"{head} hung: killed after {args.timeout_s:.0f} s | - |"
     rows = [line for line in proc.stdout.splitlines() if line.startswith("|")]
