@@ -40,6 +40,7 @@ if __package__ in (None, ""):  # `python experiments/reproduce.py`: make the rep
 
 from cpig_jax.algos import registry  # noqa: E402
 from cpig_jax.cli_config import own_keys  # noqa: E402
+from envs import returns  # noqa: E402
 from experiments import reproduce_report as rr  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -80,21 +81,48 @@ SMOKE_FLAGS = {"--eval-every": "100", "--n-envs": "2", "--eval-episodes": "2"}
 
 @dataclasses.dataclass(frozen=True)
 class Scale:
-    """A protocol: the paper's, or the CPU-scale fallback (small networks, the same update-to-data ratio)."""
+    """A results set: a protocol (the paper's, or the CPU-scale fallback: small networks, the same
+    update-to-data ratio), the sparse MPE reward its cells ran, and where they live."""
 
     name: str
+    protocol: str  # "paper" | "cpu"
     out: Path  # default results root
     seeds: int
-    label: str  # prefixed to every title ("" for the paper's protocol)
+    label: str  # prefixed to every title ("" for the paper's protocol on the current reward)
+    # env options every MPE sparse cell runs with, over the env's defaults ({}: the calibrated defaults)
+    mpe_sparse: dict = dataclasses.field(default_factory=dict)
+    tasks: tuple[str, ...] | None = None  # the tasks this set holds (None: every Table I task)
+    tables: tuple[str, ...] = ("table1", "ablation", "reacher")  # the tables it holds cells of
+
+    def layout(self, table: str, out: Path, reward: str, return_scale: str, link_root: str = "") -> rr.Layout:
+        options = {task: self.reward_options(task, reward) for task in MPE_TASKS}
+        return rr.Layout(out, table, reward, self.label, link_root, return_scale, options)
+
+    def own_cells(self, table: str) -> list[tuple[str, str]]:
+        """The (task, algo) cells of `table` this set holds, in the table's order."""
+        if table not in self.tables:
+            return []
+        return [c for c in cells(table, None, None) if self.tasks is None or c[0] in self.tasks]
 
     def steps(self, task: str) -> int:
-        if self.name == "cpu":
+        if self.protocol == "cpu":
             return CPU_STEPS
         return 2_000_000 if task in MPE_TASKS else 5_000_000
 
+    def reward_options(self, task: str, reward: str) -> dict:
+        """The env options of a cell's sparse reward, written out in full (the env's defaults, then the
+        set's), so every cell's config.json states the reward definition it ran."""
+        if reward != "sparse" or task not in MPE_TASKS:
+            return {}
+        import envs
+
+        keys = MPE_REWARD_KEYS[task]
+        defaults = envs.env_options(task)
+        return {k: self.mpe_sparse.get(k, defaults[k]) for k in keys}
+
     def settings(self, task: str, algo: str) -> tuple[dict[str, str], dict[str, str]]:
         """(flags, --set items) this protocol gives a cell, on top of the paper's config for its env."""
-        if self.name == "paper":
+        if self.protocol == "paper":
             return {}, {}
         sets = own_keys(algo, CPU_SET)  # each method's own width keys (the CLI refuses another's)
         flags = {} if task in MPE_TASKS else dict(CPU_MUJOCO_EVAL)
@@ -106,6 +134,14 @@ class Scale:
         return flags, sets
 
 
+# The options that define each MPE task's sparse reward (envs/mpe; calibrated by
+# experiments/calibrate_sparse.py).
+MPE_REWARD_KEYS = {
+    "navigation": ("sparse_credit", "cover_radius"),
+    "reference": ("sparse_credit", "goal_radius"),
+}
+# The sparse MPE reward before calibration: every target within 0.1 (no method ever earned it).
+OLD_MPE_SPARSE = {"cover_radius": 0.1, "goal_radius": 0.1}
 # CPU-scale protocol: 64-wide networks for every method; every off-policy method makes CPU_UPDATES gradient
 # updates per iteration of CPU_N_ENVS env steps (one update per 5 env steps), batch 256, 100k-step buffer;
 # MAPPO keeps its own rollout settings (on-policy). MPE keeps the paper's evaluation (every 1000 steps, 20
@@ -129,9 +165,20 @@ CPU_OFF_POLICY_SET = {
     "warmup_steps": "5000",
 }
 CPU_MUJOCO_EVAL = {"--eval-every": "5000", "--eval-episodes": "20"}
+OLD_LABEL = "old sparse MPE reward (every target within 0.1)"
 SCALES = {
-    "paper": Scale("paper", REPO / "experiments/results/reproduce", seeds=5, label=""),
-    "cpu": Scale("cpu", REPO / "experiments/results/reproduce_cpu", seeds=3, label="CPU-scale"),
+    "paper": Scale("paper", "paper", REPO / "experiments/results/reproduce", seeds=5, label=""),
+    "cpu": Scale("cpu", "cpu", REPO / "experiments/results/reproduce_cpu", seeds=3, label="CPU-scale"),
+    # The cells made on the sparse MPE reward before its calibration, kept and labelled as such.
+    "paper-r0.1": Scale(
+        "paper-r0.1", "paper", REPO / "experiments/results/reproduce_r0.1", seeds=5, label=OLD_LABEL,
+        mpe_sparse=OLD_MPE_SPARSE, tasks=MPE_TASKS, tables=("table1",),
+    ),
+    "cpu-r0.1": Scale(
+        "cpu-r0.1", "cpu", REPO / "experiments/results/reproduce_cpu_r0.1", seeds=3,
+        label=f"CPU-scale, {OLD_LABEL}", mpe_sparse=OLD_MPE_SPARSE, tasks=MPE_TASKS,
+        tables=("table1", "ablation"),
+    ),
 }
 
 
@@ -201,6 +248,9 @@ def fresh_argv(cell: Cell, scale: Scale, args: argparse.Namespace) -> list[str]:
     argv = ["--env", cell.task, "--reward", cell.reward, "--algo", algo, "--seeds", str(args.seeds)]
     argv += ["--steps", str(cell.steps), "--out", arg_path(cell.dir)]
     flags, sets = scale.settings(cell.task, algo)
+    options = scale.reward_options(cell.task, cell.reward)
+    if options:
+        sets["env_options"] = json.dumps(options, sort_keys=True)
     if args.smoke:
         flags, sets = {**flags, **SMOKE_FLAGS}, {**sets, **own_keys(algo, SMOKE_SET)}
     for item in args.set:
@@ -470,15 +520,18 @@ def summary_table(cell_list: list[Cell]) -> str:
     return "\n".join(lines)
 
 
-def report_cells(table: str, selected: list[tuple[str, str]]) -> list[tuple[str, str]]:
-    """The table's own cells, then any other selected ones: the written report always covers the table."""
-    own = cells(table, None, None)
+def report_cells(table: str, scale: Scale, selected: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """The set's own cells of the table, then any other selected ones: the written report always covers
+    the table."""
+    own = scale.own_cells(table)
     return own + [c for c in selected if c not in own]
 
 
-def write_report(table: str, scale: Scale, out: Path, cell_list, reward: str, update_results: bool) -> str:
+def write_report(
+    table: str, scale: Scale, out: Path, cell_list, reward: str, update_results: bool, return_scale: str
+) -> str:
     """<out>/<table>.md and the figures; the RESULTS.md section when `update_results`."""
-    text = rr.report(rr.Layout(out, table, reward, scale.label), cell_list)
+    text = rr.report(scale.layout(table, out, reward, return_scale), cell_list)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{table}.md").write_text(text)
     if update_results and RESULTS_MD.exists():
@@ -489,19 +542,24 @@ def write_report(table: str, scale: Scale, out: Path, cell_list, reward: str, up
 
 
 def results_section(table: str, scale: Scale, out: Path | None = None, reward: str = "sparse") -> str:
-    """A table's RESULTS.md section: its own cells, figure links relative to the repository root."""
+    """A table's RESULTS.md section (on the paper's return scale): the set's own cells, figure links
+    relative to the repository root."""
     out = out or scale.out
     link_root = f"{out.resolve().relative_to(REPO)}/"
-    layout = rr.Layout(out, table, reward, scale.label, link_root)
-    return rr.report(layout, cells(table, None, None), write_figures=False)
+    layout = scale.layout(table, out, reward, "paper", link_root)
+    return rr.report(layout, scale.own_cells(table), write_figures=False)
+
+
+def results_sections() -> list[tuple[str, Scale, str]]:
+    """(section name, results set, table) of every generated section of RESULTS.md."""
+    return [(rr.section_name(t, s.name), s, t) for s in SCALES.values() for t in s.tables]
 
 
 def refresh_results_md(path: Path = RESULTS_MD) -> None:
     """Every generated section of RESULTS.md from the committed results; the hand-written text stays."""
     text = path.read_text()
-    for scale in SCALES.values():
-        for table in TABLES:
-            text = rr.replace_section(text, rr.section_name(table, scale.name), results_section(table, scale))
+    for name, scale, table in results_sections():
+        text = rr.replace_section(text, name, results_section(table, scale))
     path.write_text(text)
 
 
@@ -512,7 +570,18 @@ def build_parser() -> argparse.ArgumentParser:
     a("--envs", help=f"comma list (default: every env of the table): {', '.join(TABLE1)}")
     a("--algos", help="comma list (default: the table's methods)")
     a("--reward", default="sparse", choices=["sparse", "dense"])
-    a("--scale", default="paper", choices=list(SCALES), help="paper: the paper's protocol; cpu: CPU-scale")
+    a(
+        "--scale",
+        default="paper",
+        choices=list(SCALES),
+        help="paper: the paper's protocol; cpu: CPU-scale; *-r0.1: the same on the old sparse MPE reward",
+    )
+    a(
+        "--return-scale",
+        default="paper",
+        choices=list(returns.RETURN_SCALES),
+        help="the scale of the report's returns (envs/returns.py; RESULTS.md: paper)",
+    )
     a("--seeds", type=int, help="seeds per cell (default: 5 paper, 3 cpu)")
     a(
         "--steps",
@@ -552,6 +621,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.parallel < 1:
         raise SystemExit(f"--parallel={args.parallel}: must be >= 1")
     scale = SCALES[args.scale]
+    if args.table not in scale.tables:
+        tables = ", ".join(scale.tables)
+        raise SystemExit(f"--scale {scale.name} holds no {args.table} cells; its tables: {tables}")
     out = (args.out or scale.out).resolve()  # the cells run with the repository as their working directory
     args.seeds = args.seeds or scale.seeds
     selected = cells(
@@ -559,6 +631,7 @@ def main(argv: list[str] | None = None) -> int:
         args.envs.split(",") if args.envs else None,
         args.algos.split(",") if args.algos else None,
     )
+    selected = [c for c in selected if scale.tasks is None or c[0] in scale.tasks]
     cell_list = [
         Cell(
             args.table,
@@ -580,7 +653,9 @@ def main(argv: list[str] | None = None) -> int:
         print(summary_table(cell_list), flush=True)
         failed = any(c.status.startswith("failed") for c in cell_list)
     update = not args.no_results_md and args.out is None and args.reward == "sparse"
-    print(write_report(args.table, scale, out, report_cells(args.table, selected), args.reward, update))
+    update = update and args.return_scale == "paper" and args.table in scale.tables
+    report_list = report_cells(args.table, scale, selected)
+    print(write_report(args.table, scale, out, report_list, args.reward, update, args.return_scale))
     return 1 if failed else 0
 
 

@@ -1,6 +1,7 @@
 """The reproduction report: tables and figures from the committed cell directories alone, and RESULTS.md.
 
-Reads only `<out>/<table>/<task>-<reward>-<algo>/metrics.csv` (the source of truth of every cell), so
+Reads only `<out>/<table>/<task>-<reward>-<algo>/metrics.csv` (the source of truth of every cell) and the
+env options its config.json records, so
 `python experiments/reproduce.py <table> --report-only` rebuilds everything on a CPU from the committed
 results. Numbers to compare against are SPEC section 5's. The markdown is deterministic (no dates), so the
 generated sections of the repository's RESULTS.md can be checked against a fresh rebuild in a test.
@@ -9,6 +10,7 @@ generated sections of the repository's RESULTS.md can be checked against a fresh
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 from pathlib import Path
@@ -16,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from cpig_jax import outputs
+from envs import returns
 
 # SPEC section 5, Table I (sparse rewards, 5 seeds): task -> algo -> final return.
 TABLE1 = {
@@ -35,7 +38,8 @@ PAPER_AVERAGE_CLAIM = {"cpig": 291.9, "hasac": 244.3, "gap": 0.20}
 ABLATION_ALGOS = ("cpig", "cpig_wo_cp", "cpig_wo_ig", "cpig_wo_sr", "cpig_mask_sweep", "cpig_train_select")
 # SPEC section 5: CPIG covers 83% of the four targets during exploration vs 62% for HASAC.
 REACHER_COVERAGE = {"cpig": 0.83, "hasac": 0.62}
-# MPE team reward is the MEAN over agents here (SPEC 3); a sum-over-agents convention multiplies by these.
+# MPE team reward is the MEAN over agents here; the paper's (HARL's) scale sums it over these many agents
+# (envs.returns). A cell's config.json may set another n_agents for Navigation; it is read from there.
 MPE_AGENTS = {"navigation": 3, "reference": 2}
 TITLES = {
     "table1": "Table I (sparse rewards): final evaluation return",
@@ -192,6 +196,9 @@ class Layout:
     reward: str = "sparse"
     label: str = ""  # "CPU-scale" for the CPU fallback protocol: prefixed to every title
     link_root: str = ""  # prefix of figure links (the .md sits in `out`; RESULTS.md at the repo root)
+    return_scale: str = "paper"  # envs.returns.RETURN_SCALES: the scale every return of the report is on
+    # task -> the sparse reward's env options the set's cells ran when their config.json names none
+    reward_options: dict = dataclasses.field(default_factory=dict)
 
     def cell_dir(self, task: str, algo: str) -> Path:
         return cell_path(self.out, self.table, task, self.reward, algo)
@@ -204,18 +211,49 @@ class Layout:
         return f"{self.label}: {text}" if self.label else text
 
 
+def cell_env_options(cell_dir: Path) -> dict:
+    """The env options a cell's config.json records ({} where it has none, or no config.json)."""
+    path = cell_dir / "config.json"
+    if not path.exists():
+        return {}
+    return dict(json.loads(path.read_text()).get("config", {}).get("env_options") or {})
+
+
+def on_scale(rows: list[dict], factor: float) -> list[dict]:
+    """The rows with their evaluation returns multiplied by `factor` (a return scale, envs.returns)."""
+    if factor == 1.0:
+        return rows
+    keys = ("eval_return", "eval_return_std")
+    return [{**r, **{k: r[k] * factor for k in keys if k in r}} for r in rows]
+
+
 def collect(layout: Layout, cells: list[tuple[str, str]], column: str) -> dict[str, dict[str, tuple]]:
-    """task -> method -> (Stat of `column`, rows); methods of a cell that has not run map to None."""
+    """task -> method -> (Stat of `column`, rows, the cell's sparse reward text); returns on the layout's
+    return scale; methods of a cell that has not run map to None."""
     found: dict[str, dict[str, tuple]] = {}
     for task, algo in cells:
-        rows = read_cell(layout.cell_dir(task, algo))
+        cell_dir = layout.cell_dir(task, algo)
+        rows = read_cell(cell_dir)
         methods = found.setdefault(task, {})
         if rows is None:
             methods[algo] = None
             continue
+        options = {**layout.reward_options.get(task, {}), **cell_env_options(cell_dir)}
+        n_agents = options.get("n_agents", MPE_AGENTS.get(task, 1))
+        rows = on_scale(rows, returns.return_factor(task, n_agents, layout.return_scale))
+        reward = reward_text(task, layout.reward, options)
         for method, group in methods_of(algo, rows).items():
-            methods[method] = (last_stat(group, column), group)
+            methods[method] = (last_stat(group, column), group, reward)
     return found
+
+
+def reward_text(task: str, reward: str, options: dict) -> str:
+    """A cell's sparse MPE reward in a few words, e.g. "all, r=0.3"; "-" for the other tasks."""
+    radius = options.get("cover_radius", options.get("goal_radius"))
+    if reward != "sparse" or radius is None:
+        return "-"
+    credit = options.get("sparse_credit", "all")
+    return f"{'all' if credit == 'all' else 'per ' + credit}, r={radius:g}"
 
 
 def report(layout: Layout, cells: list[tuple[str, str]], write_figures: bool = True) -> str:
@@ -244,11 +282,13 @@ def note(table: str) -> str:
         )
     return (
         "Final eval return = mean +- std over seeds of each seed's last evaluation (`eval_return` of "
-        "metrics.csv). This project's MPE team reward is the MEAN over agents (SPEC 3); a sum-over-agents "
-        "convention multiplies MPE returns by n_agents (3 for Navigation, 2 for Reference): column "
-        "`x n_agents`. Which convention the paper's numbers use is not stated; rankings and relative gaps "
-        "do not depend on it. Absolute returns need not match the paper's (the sparse thresholds are this "
-        "project's, SPEC 4); the ranking is what is checked."
+        "metrics.csv, the team reward: the MEAN over agents), shown on the paper's scale, HARL's: the SUM "
+        "over agents on MPE (x3 Navigation, x2 Reference; HARL's MPE wrapper gives every agent the sum of "
+        "the agents' rewards), the one shared reward on MaMuJoCo (envs/returns.py); the team-mean column "
+        "shows MPE's as trained. Rankings and relative gaps do not depend on the scale. Column `reward`: the "
+        "cell's sparse MPE reward (`all`: +1 on a step with every target covered, `per landmark` / `per "
+        "agent`: +1 per covered target; r = the radius). Absolute returns need not match the paper's (the "
+        "sparse thresholds are this project's); the ranking is what is checked."
     )
 
 
@@ -261,20 +301,24 @@ def paper_value(table: str, task: str, method: str) -> float | None:
 
 
 def result_rows(layout: Layout, found: dict) -> list[str]:
-    mpe = any(task in MPE_AGENTS for task in found)
-    head = "| task | method | steps | seeds | ours |" + (" ours x n_agents |" if mpe else "") + " paper |"
-    lines = [head, "|---|---|---:|---:|---:|" + ("---:|" if mpe else "") + "---:|"]
+    scaled = any(returns.return_factor(t, 2, layout.return_scale) != 1.0 for t in found)
+    scale = layout.return_scale.replace("_", " ")
+    head = f"| task | method | reward | steps | seeds | ours ({scale} scale) |"
+    head += " ours (team mean) |" if scaled else ""
+    lines = [head + " paper |", "|---|---|---|---:|---:|---:|" + ("---:|" if scaled else "") + "---:|"]
     for task, methods in found.items():
+        factor = returns.return_factor(task, MPE_AGENTS.get(task, 1), layout.return_scale)
         for method, got in methods.items():
             paper = paper_value(layout.table, task, method)  # None for a sweep point's label
             paper_text = "-" if paper is None else f"{paper:g}"
             stat = None if got is None else got[0]
             steps = "-" if stat is None else f"{stat.step:,}"
             seeds = "-" if stat is None else str(stat.n_seeds)
-            row = f"| {task} | {method} | {steps} | {seeds} | {stat_text(stat)} |"
-            if mpe:
-                n = MPE_AGENTS.get(task)
-                row += f" {stat_text(stat, n) if n and stat else '-'} |"
+            reward = "-" if got is None else got[2]
+            row = f"| {task} | {method} | {reward} | {steps} | {seeds} | {stat_text(stat)} |"
+            if scaled:
+                same = factor == 1.0 or layout.table == "reacher"
+                row += f" {'-' if same or stat is None else stat_text(stat, 1.0 / factor)} |"
             lines.append(row + f" {paper_text} |")
     return lines
 

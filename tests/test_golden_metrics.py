@@ -19,10 +19,13 @@ import pytest
 from cpig_jax.run import main
 
 DATA = Path(__file__).parent / "data" / "issue15_golden"
+# The files log dense Navigation's sparse-reward metrics (eval_sparse_reward, ...) at the radius of their
+# day, 0.1; the calibrated default is 0.3 (experiments/calibrate_sparse.py), and it changes no training.
+OLD_SPARSE = ["--set", 'env_options={"cover_radius": 0.1}']
 OFF_POLICY = [
     "--env", "navigation", "--steps", "3000", "--seeds", "1", "--eval-every", "1000", "--eval-episodes", "2",
     "--n-envs", "10", "--set", "warmup_steps=1000", "--set", "batch_size=32", "--set", "buffer_size=10000",
-    "--set", "updates_per_step=2", "--checkpoint-every", "100000",
+    "--set", "updates_per_step=2", "--checkpoint-every", "100000", *OLD_SPARSE,
 ]  # fmt: skip
 RUNS = {
     "cpig": [
@@ -35,7 +38,7 @@ RUNS = {
         "--env", "navigation", "--steps", "2000", "--seeds", "1", "--eval-every", "1000",
         "--eval-episodes", "2", "--n-envs", "8", "--algo", "mappo", "--set", "mappo_hidden=16,16",
         "--set", "mappo_rollout_length=25",
-        "--set", "mappo_epochs=2", "--checkpoint-every", "100000",
+        "--set", "mappo_epochs=2", "--checkpoint-every", "100000", *OLD_SPARSE,
         # The pre-redesign run bootstrapped at time limits (MPE's default since session 6: no bootstrap).
         "--set", "mappo_truncation_bootstrap=true",
     ],

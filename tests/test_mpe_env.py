@@ -54,7 +54,7 @@ LANDMARKS = [[-0.8, 0.0], [0.0, 0.0], [0.8, 0.0]]
     ],
 )
 def test_navigation_sparse_reward(agent_pos, expected, covered, pairs):
-    env = Navigation(reward="sparse")
+    env = Navigation(reward="sparse", cover_radius=0.1)
     state = nav_state(agent_pos, LANDMARKS)
     assert float(env.sparse_reward(state)) == expected
     assert int(env.covered_landmarks(state)) == covered and int(env.colliding_pairs(state)) == pairs
@@ -67,13 +67,40 @@ def test_navigation_sparse_reward(agent_pos, expected, covered, pairs):
 def test_navigation_sparse_covered_and_colliding():
     landmarks = [[0.0, 0.0], [0.2, 0.0], [0.9, 0.9]]
     state = nav_state([[0.0, 0.0], [0.2, 0.0], [0.9, 0.9]], landmarks)
-    assert float(Navigation(reward="sparse").sparse_reward(state)) == 0.0  # +1 coverage - 1 pair
+    assert float(Navigation(reward="sparse", cover_radius=0.1).sparse_reward(state)) == 0.0  # +1 - 1 pair
 
 
 def test_navigation_cover_radius_option():
     state = nav_state([[-0.8, 0.15], [0.0, 0.0], [0.8, 0.0]], LANDMARKS)
-    assert float(Navigation(reward="sparse").sparse_reward(state)) == 0.0
+    assert float(Navigation(reward="sparse", cover_radius=0.1).sparse_reward(state)) == 0.0
     assert float(Navigation(reward="sparse", cover_radius=0.2).sparse_reward(state)) == 1.0
+
+
+def test_navigation_calibrated_default_is_all_landmarks_within_0_3():
+    """The calibrated default (experiments/calibrate_sparse.py's rule): every landmark within 0.3."""
+    env = Navigation(reward="sparse")
+    assert (env.sparse_credit, env.cover_radius) == ("all", 0.3)
+    # first agent 0.29 from its landmark: covered at 0.3; 0.31: not
+    assert float(env.sparse_reward(nav_state([[-0.8, 0.29], [0.0, 0.0], [0.8, 0.0]], LANDMARKS))) == 1.0
+    assert float(env.sparse_reward(nav_state([[-0.8, 0.31], [0.0, 0.0], [0.8, 0.0]], LANDMARKS))) == 0.0
+
+
+@pytest.mark.parametrize(
+    "agent_pos,expected",
+    [
+        ([[-0.75, 0.0], [0.0, 0.05], [0.8, -0.09]], 3.0),  # three landmarks covered
+        ([[-0.75, 0.0], [0.0, 0.05], [0.8, -0.11]], 2.0),  # the third just outside 0.1
+        ([[-0.75, 0.0], [-0.5, 0.0], [0.5, 0.5]], 0.0),  # one covered, agents 0 and 1 collide: 1 - 1
+        ([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]], -2.0),  # one covered (the middle one), three pairs
+    ],
+)
+def test_navigation_per_landmark_credit(agent_pos, expected):
+    """sparse_credit="landmark": +1 per covered landmark per step, minus 1 per colliding pair."""
+    env = Navigation(reward="sparse", sparse_credit="landmark", cover_radius=0.1)
+    state = nav_state(agent_pos, LANDMARKS)
+    assert float(env.sparse_reward(state)) == expected
+    _, ts = env.step(state, still_actions(env), jax.random.key(0))
+    assert float(ts.reward) == expected
 
 
 # ----- dense rewards, worked out by hand -----
@@ -115,7 +142,7 @@ def test_reference_dense_reward():
     ],
 )
 def test_reference_sparse_reward(agent_pos, expected):
-    env = Reference(reward="sparse")
+    env = Reference(reward="sparse", goal_radius=0.1)
     state = ref_state(agent_pos, LANDMARKS, goal_landmark=[0, 2])
     assert float(env.sparse_reward(state)) == expected
     _, ts = env.step(state, still_actions(env), jax.random.key(0))
@@ -124,8 +151,21 @@ def test_reference_sparse_reward(agent_pos, expected):
 
 def test_reference_goal_radius_option():
     state = ref_state([[0.8, 0.15], [-0.8, 0.0]], LANDMARKS, goal_landmark=[0, 2])
-    assert float(Reference(reward="sparse").sparse_reward(state)) == 0.0
+    assert float(Reference(reward="sparse", goal_radius=0.1).sparse_reward(state)) == 0.0
     assert float(Reference(reward="sparse", goal_radius=0.2).sparse_reward(state)) == 1.0
+
+
+def test_reference_calibrated_default_and_per_agent_credit():
+    """Default: both agents within 0.3 of their targets; "agent": +1 per agent at its target."""
+    env = Reference(reward="sparse")
+    assert (env.sparse_credit, env.goal_radius) == ("all", 0.3)
+    both = ref_state([[0.8, 0.29], [-0.8, 0.0]], LANDMARKS, goal_landmark=[0, 2])
+    one = ref_state([[0.8, 0.31], [-0.8, 0.0]], LANDMARKS, goal_landmark=[0, 2])
+    assert float(env.sparse_reward(both)) == 1.0 and float(env.sparse_reward(one)) == 0.0
+    per_agent = Reference(reward="sparse", sparse_credit="agent")
+    assert float(per_agent.sparse_reward(both)) == 2.0 and float(per_agent.sparse_reward(one)) == 1.0
+    _, ts = per_agent.step(one, still_actions(per_agent), jax.random.key(0))
+    assert float(ts.reward) == 1.0
 
 
 # ----- actions, comm, physics -----
@@ -227,6 +267,13 @@ def test_bad_options_raise(cls, options, name):
         cls(**options)
 
 
+def test_bad_sparse_credit_names_the_allowed_values():
+    with pytest.raises(ValueError, match=r"^navigation: sparse_credit='half' must be one of: all, landmark$"):
+        envs.make("navigation", reward="sparse", sparse_credit="half")
+    with pytest.raises(ValueError, match=r"^reference: sparse_credit='landmark' must be one of: all, agent$"):
+        envs.make("reference", reward="sparse", sparse_credit="landmark")
+
+
 def test_registry():
     env = envs.make("navigation", reward="sparse")
     assert isinstance(env, Navigation) and env.reward_type == "sparse"
@@ -235,6 +282,7 @@ def test_registry():
     assert set(envs.env_options("navigation")) == {
         "n_agents",
         "cover_radius",
+        "sparse_credit",
         "local_ratio",
         "episode_length",
     }

@@ -1,5 +1,6 @@
 """experiments/reproduce.py and reproduce_report.py: cells, protocols, parallel runs, report, RESULTS.md."""
 
+import dataclasses
 import json
 import os
 import sys
@@ -55,26 +56,34 @@ def test_paper_average_claim_arithmetic():
 
 def test_table1_report_rows_sum_scale_ranking_and_gap(tmp_path):
     cells = reproduce.cells("table1", ["navigation", "hopper_3x1"], None)
-    layout = rr.Layout(tmp_path, "table1")
+    options = {"navigation": {"sparse_credit": "all", "cover_radius": 0.3}}
+    layout = rr.Layout(tmp_path, "table1", reward_options=options)
     for algo, (a, b) in {"cpig": (4, 6), "hatd3": (3, 3), "hasac": (1, 1), "mappo": (0, 2)}.items():
         two_seeds(layout.cell_dir("navigation", algo), a, b)
+    # a cell whose config.json names its own reward options: they win over the set's
+    config = {"config": {"env_options": {"cover_radius": 0.1, "sparse_credit": "landmark"}}}
+    (layout.cell_dir("navigation", "mappo") / "config.json").write_text(json.dumps(config))
     for algo, value in {"cpig": -10, "hatd3": -20}.items():
         two_seeds(layout.cell_dir("hopper_3x1", algo), value, value)
     text = rr.report(layout, cells)
-    # mean over agents 5 +- 1; the sum-over-agents column x 3 for Navigation; no such column for MuJoCo
-    assert "| navigation | cpig | 200 | 2 | 5.00 +- 1.00 | 15.00 +- 3.00 | 19.3 |" in text
-    assert "| navigation | mappo | 200 | 2 | 1.00 +- 1.00 | 3.00 +- 3.00 | 4.2 |" in text
-    assert "| hopper_3x1 | hatd3 | 200 | 2 | -20.00 +- 0.00 | - | -33.6 |" in text
-    assert "| hopper_3x1 | hasac | - | - | not run | - | -16.9 |" in text
+    # team mean 5 +- 1, on the paper's scale x 3 agents for Navigation; MuJoCo's shared reward as it is
+    assert "| navigation | cpig | all, r=0.3 | 200 | 2 | 15.00 +- 3.00 | 5.00 +- 1.00 | 19.3 |" in text
+    mappo = "| navigation | mappo | per landmark, r=0.1 | 200 | 2 | 3.00 +- 3.00 | 1.00 +- 1.00 | 4.2 |"
+    assert mappo in text
+    assert "| hopper_3x1 | hatd3 | - | 200 | 2 | -20.00 +- 0.00 | - | -33.6 |" in text
+    assert "| hopper_3x1 | hasac | - | - | - | not run | - | -16.9 |" in text
+    team = rr.report(dataclasses.replace(layout, return_scale="team_mean"), cells, write_figures=False)
+    assert "| navigation | cpig | all, r=0.3 | 200 | 2 | 5.00 +- 1.00 | 19.3 |" in team
+    assert "ours (team mean scale)" in team and "ours (paper scale)" in text
     # ours cpig > hatd3 > hasac > mappo; the paper's cpig > hasac > hatd3 > mappo
     assert "| navigation | cpig > hatd3 > hasac > mappo | cpig > hasac > hatd3 > mappo | yes | no |" in text
     assert "| hopper_3x1 | cpig > hatd3 | cpig > hatd3 | yes | yes (2 of 4 methods run) |" in text
     # gaps: (5 - 3) / 3 and (-10 - -20) / 20; the paper's (19.3 - 10.4) / 10.4 and (-4.8 - -16.9) / 16.9
-    assert "| navigation | 5.00 | hatd3 3.00 | +66.7% | 19.3 | hasac 10.4 | +85.6% |" in text
+    assert "| navigation | 15.00 | hatd3 9.00 | +66.7% | 19.3 | hasac 10.4 | +85.6% |" in text
     assert "| hopper_3x1 | -10.00 | hatd3 -20.00 | +50.0% | -4.8 | hasac -16.9 | +71.6% |" in text
     assert "| average of the per-task gaps (2 tasks) | | | +58.3% | | | +78.6% |" in text
     # only navigation has all four methods: averages there, ours and the paper's
-    assert "| averages over the 1 tasks with all four methods | 5.00 | hatd3 3.00 | +66.7% | 19.3 |" in text
+    assert "| averages over the 1 tasks with all four methods | 15.00 | hatd3 9.00 | +66.7% | 19.3 |" in text
     assert rr.paper_average_check() in text
     assert "![navigation-sparse](table1/navigation-sparse.png)" in text
     assert (tmp_path / "table1" / "navigation-sparse.png").stat().st_size > 0
@@ -87,16 +96,16 @@ def test_reacher_and_ablation_reports(tmp_path):
     )
     text = rr.report(layout, reproduce.cells("reacher", None, None))
     assert text.startswith("### CPU-scale: Reacher4")
-    assert "| reacher4_2x1 | cpig | 200 | 2 | 0.88 +- 0.12 | 0.83 |" in text
-    assert "| reacher4_2x1 | hasac | - | - | not run | 0.62 |" in text
-    assert "| reacher4_2x1 | hatd3 | - | - | not run | - |" in text  # every Table I method
+    assert "| reacher4_2x1 | cpig | - | 200 | 2 | 0.88 +- 0.12 | 0.83 |" in text
+    assert "| reacher4_2x1 | hasac | - | - | - | not run | 0.62 |" in text
+    assert "| reacher4_2x1 | hatd3 | - | - | - | not run | - |" in text  # every Table I method
     assert (tmp_path / "reacher" / "reacher4_2x1-sparse-coverage.png").exists()
     layout = rr.Layout(tmp_path, "ablation")
     two_seeds(layout.cell_dir("navigation", "cpig"), 2, 2)
     two_seeds(layout.cell_dir("navigation", "cpig_wo_ig"), 3, 3)
     text = rr.report(layout, reproduce.cells("ablation", ["navigation"], None))
     assert "| navigation | cpig_wo_ig > cpig | cpig first | no (ours: cpig_wo_ig) | - |" in text
-    assert "| navigation | 2.00 | cpig_wo_ig 3.00 | -33.3% |" in text
+    assert "| navigation | 6.00 | cpig_wo_ig 9.00 | -33.3% |" in text  # the paper scale: x 3 agents
 
 
 def test_report_only_on_an_empty_results_dir_says_not_run(tmp_path, capsys):
@@ -120,12 +129,28 @@ def test_marker_replacement_keeps_the_hand_written_text():
 def test_results_md_matches_the_committed_results():
     """RESULTS.md's generated sections are exactly what --report-only rebuilds from experiments/results."""
     text = (reproduce.REPO / "RESULTS.md").read_text()
-    for scale in reproduce.SCALES.values():
-        for table in reproduce.TABLES:
-            expected = reproduce.results_section(table, scale)
-            assert rr.read_section(text, rr.section_name(table, scale.name)) == expected, (table, scale.name)
-            if scale.label:
-                assert expected.startswith(f"### {scale.label}: ")
+    for name, scale, table in reproduce.results_sections():
+        expected = reproduce.results_section(table, scale)
+        assert rr.read_section(text, name) == expected, name
+        if scale.label:
+            assert expected.startswith(f"### {scale.label}: ")
+
+
+def test_every_new_mpe_cell_names_its_sparse_reward_and_old_sets_the_old_one(tmp_path):
+    """A sparse MPE cell's command passes its reward options in full: the calibrated env defaults for the
+    current sets, radius 0.1 for the sets kept from before the calibration; MuJoCo cells pass none."""
+    args = reproduce.build_parser().parse_args(["table1"])
+    args.seeds = 3
+    for scale, radius in (("cpu", 0.3), ("cpu-r0.1", 0.1), ("paper", 0.3)):
+        cell = reproduce.Cell("table1", "reference", "cpig", "sparse", 100, tmp_path / "c")
+        argv = reproduce.fresh_argv(cell, reproduce.SCALES[scale], args)
+        expected = json.dumps({"goal_radius": radius, "sparse_credit": "all"})
+        assert argv[argv.index(f"env_options={expected}") - 1] == "--set", (scale, argv)
+    cell = reproduce.Cell("table1", "hopper_3x1", "cpig", "sparse", 100, tmp_path / "c")
+    assert not any("env_options" in a for a in reproduce.fresh_argv(cell, reproduce.SCALES["cpu"], args))
+    assert [c[0] for c in reproduce.SCALES["cpu-r0.1"].own_cells("table1")] == ["navigation"] * 7 + [
+        "reference"
+    ] * 7
 
 
 def test_cpu_scale_gives_every_method_64_wide_networks_and_the_same_update_ratio(tmp_path):
@@ -149,7 +174,11 @@ def test_cpu_scale_gives_every_method_64_wide_networks_and_the_same_update_ratio
     cell_dir = reproduce.SCALES["paper"].out / "ablation" / "navigation-sparse-cpig_mask_sweep"
     sweep = reproduce.Cell("ablation", "navigation", "cpig_mask_sweep", "sparse", 10, cell_dir)
     argv = reproduce.fresh_argv(sweep, reproduce.SCALES["paper"], args)
-    assert argv[-2:] == ["--sweep", "mask_keep_prob=0.2,0.8"] and "--set" not in argv
+    # the paper protocol adds no settings but the cell's reward options
+    sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
+    assert argv[-2:] == ["--sweep", "mask_keep_prob=0.2,0.8"] and [s.split("=")[0] for s in sets] == [
+        "env_options"
+    ]
     # recorded commands name the cell relative to the repository, so they work in any checkout
     assert (
         argv[argv.index("--out") + 1]
@@ -217,7 +246,7 @@ def test_two_cells_side_by_side_stop_on_budget_resume_and_keep_only_small_files(
         assert (cell_dir / "checkpoints").is_dir()
     assert reproduce.main(base) == 0  # resumes both, side by side, to 200 steps
     out = capsys.readouterr().out
-    assert "[resume] navigation-sparse-cpig" in out and "| navigation | mappo | 200 | 2 |" in out
+    assert "[resume] navigation-sparse-cpig" in out and "| navigation | mappo | all, r=0.3 | 200 | 2 |" in out
     for cell_dir in cell_dirs:
         assert f"| {cell_dir.name} | done |" in out
         assert sorted(p.name for p in cell_dir.iterdir()) == sorted(reproduce.SMALL_FILES)

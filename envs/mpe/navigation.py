@@ -10,8 +10,12 @@ Matches mpe2 1.1.1:
 - dense reward of agent i (after the physics step): (1 - local_ratio) * G + local_ratio * L_i with
   G = -sum over landmarks of the nearest agent's distance, L_i = -#{j != i : |p_i - p_j| < 0.3};
   the team reward is the mean over agents;
-- sparse reward (this project's, SPEC 3): +1 if every landmark has an agent closer than `cover_radius`,
-  minus 1 per colliding agent pair (|p_i - p_j| < 0.3, each pair once);
+- sparse reward (this project's; the paper states a success reward without its threshold): the success
+  term minus 1 per colliding agent pair (|p_i - p_j| < 0.3, each pair once). `sparse_credit="all"`: +1 on a
+  step where every landmark has an agent closer than `cover_radius` (the paper's "all targets" reading);
+  `"landmark"`: +1 per covered landmark (per-target credit, as Roy et al. 2020's sparse spread). The
+  defaults come from `experiments/calibrate_sparse.py` by a rule fixed before any learner ran on them
+  (README, "Sparse MPE calibration"); `sparse_credit="all", cover_radius=0.1` is the original definition;
 - reset: agent and landmark positions uniform in [-1, 1]^2, velocities and comm zero; 25 steps per episode.
 
 Landmarks neither move nor collide here, so the physics runs on the agents only (landmarks receive and exert
@@ -27,9 +31,10 @@ from flax import struct
 
 from envs.core import MultiAgentEnv
 from envs.mpe import world
-from envs.options import COMMON_RULES, POSITIVE, Integer, Real
+from envs.options import COMMON_RULES, POSITIVE, Choice, Integer, Real
 
 AGENT_SIZE = 0.15
+SPARSE_CREDITS = ("all", "landmark")  # success when every landmark is covered | +1 per covered landmark
 DIM_C = 2  # simple_spread's comm width; the agents are silent, so it only pads the observation with zeros
 
 
@@ -48,6 +53,7 @@ OPTION_RULES = {
     **COMMON_RULES,
     "n_agents": Integer(2),
     "cover_radius": POSITIVE,
+    "sparse_credit": Choice(SPARSE_CREDITS),
     "local_ratio": Real(0.0, 1.0),
 }
 
@@ -62,7 +68,8 @@ class Navigation(MultiAgentEnv):
         *,
         reward: str = "dense",
         n_agents: int = 3,
-        cover_radius: float = 0.1,
+        cover_radius: float = 0.3,
+        sparse_credit: str = "all",
         local_ratio: float = 0.5,
         episode_length: int = 25,
     ):
@@ -71,6 +78,8 @@ class Navigation(MultiAgentEnv):
             reward: "dense" (mpe2's reward) or "sparse" (coverage bonus minus collisions).
             n_agents: number of agents, and of landmarks (mpe2's N), >= 2.
             cover_radius: sparse reward: a landmark is covered by an agent closer than this, in (0, inf).
+            sparse_credit: sparse reward's success term: "all" (+1 on a step with every landmark covered) or
+                "landmark" (+1 per covered landmark).
             local_ratio: dense reward: weight of the local collision term, in [0, 1] (mpe2 default 0.5).
             episode_length: steps per episode (mpe2's max_cycles), >= 1.
         """
@@ -129,9 +138,15 @@ class Navigation(MultiAgentEnv):
         """[] int32: unordered pairs of overlapping agents."""
         return (jnp.sum(self._collisions(state)) // 2).astype(jnp.int32)
 
+    def sparse_success(self, state: NavigationState) -> jax.Array:
+        """[] float32: the sparse reward's positive term (`sparse_credit`), collisions left out."""
+        covered = self.covered_landmarks(state)
+        if self.sparse_credit == "all":
+            return (covered == self.n_landmarks).astype(jnp.float32)
+        return covered.astype(jnp.float32)
+
     def sparse_reward(self, state: NavigationState) -> jax.Array:
-        all_covered = self.covered_landmarks(state) == self.n_landmarks
-        return all_covered.astype(jnp.float32) - self.colliding_pairs(state).astype(jnp.float32)
+        return self.sparse_success(state) - self.colliding_pairs(state).astype(jnp.float32)
 
     def agent_rewards(self, state: NavigationState) -> jax.Array:
         """[n_agents] rewards of the active type; the sparse reward is a team reward, given to every agent."""

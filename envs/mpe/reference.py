@@ -14,8 +14,11 @@ blue. Matches mpe2 1.1.1:
   colour of the own `goal_b` 3, the other agent's comm 10;
 - dense reward of agent i: (1 - local_ratio) * mean_j L_j + local_ratio * L_i, with
   L_i = -|p_other(i) - p_landmark(goal_landmark[i])|; the team reward is the mean over agents (= mean_j L_j);
-- sparse reward (this project's, SPEC 3): +1 on a step where every agent is closer than `goal_radius` to
-  its own target (equivalently: every L_i > -goal_radius);
+- sparse reward (this project's; the paper states a success reward without its threshold):
+  `sparse_credit="all"`: +1 on a step where every agent is closer than `goal_radius` to its own target
+  (equivalently: every L_i > -goal_radius); `"agent"`: +1 per agent at its target (per-target credit). The
+  defaults come from `experiments/calibrate_sparse.py` (README, "Sparse MPE calibration");
+  `sparse_credit="all", goal_radius=0.1` is the original definition;
 - reset: goals uniform over the 3 landmarks, positions uniform in [-1, 1]^2, velocities and comm zero;
   25 steps per episode.
 """
@@ -29,7 +32,7 @@ from flax import struct
 
 from envs.core import MultiAgentEnv
 from envs.mpe import world
-from envs.options import COMMON_RULES, POSITIVE, Real
+from envs.options import COMMON_RULES, POSITIVE, Choice, Real
 
 N_AGENTS = 2
 N_LANDMARKS = 3
@@ -37,7 +40,14 @@ DIM_C = 10
 AGENT_SIZE = 0.05
 LANDMARK_COLOURS = np.array([[0.75, 0.25, 0.25], [0.25, 0.75, 0.25], [0.25, 0.25, 0.75]], np.float32)
 OTHER = np.array([1, 0], np.int32)  # the other agent of agent i
-OPTION_RULES = {**COMMON_RULES, "goal_radius": POSITIVE, "local_ratio": Real(0.0, 1.0)}
+# the success term: both agents at their targets | +1 per agent at its target
+SPARSE_CREDITS = ("all", "agent")
+OPTION_RULES = {
+    **COMMON_RULES,
+    "goal_radius": POSITIVE,
+    "sparse_credit": Choice(SPARSE_CREDITS),
+    "local_ratio": Real(0.0, 1.0),
+}
 
 
 @struct.dataclass
@@ -60,7 +70,8 @@ class Reference(MultiAgentEnv):
         self,
         *,
         reward: str = "dense",
-        goal_radius: float = 0.1,
+        goal_radius: float = 0.3,
+        sparse_credit: str = "all",
         local_ratio: float = 0.5,
         episode_length: int = 25,
     ):
@@ -68,6 +79,8 @@ class Reference(MultiAgentEnv):
         Args:
             reward: "dense" (mpe2's reward) or "sparse" (both agents at their targets).
             goal_radius: sparse reward: an agent is at its target when closer than this, in (0, inf).
+            sparse_credit: sparse reward: "all" (+1 on a step with both agents at their targets) or "agent"
+                (+1 per agent at its target).
             local_ratio: dense reward: weight of the agent's own term, in [0, 1] (mpe2 default 0.5).
             episode_length: steps per episode (mpe2's max_cycles), >= 1.
         """
@@ -116,7 +129,10 @@ class Reference(MultiAgentEnv):
         return jnp.sum(self.goal_distance(state) < self.goal_radius).astype(jnp.int32)
 
     def sparse_reward(self, state: ReferenceState) -> jax.Array:
-        return (self.agents_at_goal(state) == N_AGENTS).astype(jnp.float32)
+        at_goal = self.agents_at_goal(state)
+        if self.sparse_credit == "all":
+            return (at_goal == N_AGENTS).astype(jnp.float32)
+        return at_goal.astype(jnp.float32)
 
     def agent_rewards(self, state: ReferenceState) -> jax.Array:
         """[2] rewards of the active type; the sparse reward is a team reward, given to every agent."""
