@@ -4,10 +4,13 @@ Everything comes from each directory's config.json and metrics.csv (the source o
 be made of runs that are still going. A series is one sweep point of one run directory; the page has
 - the eval return curves of every series on shared axes (one figure per env and reward type), mean +- std
   over the series' seeds at every evaluation;
-- a table of final (last evaluation) and best (best mean over seeds at any evaluation) returns;
+- a table of final (last evaluation) and best (best mean over seeds at any evaluation) returns, with the
+  number of seeds and their ids;
 - the intention metrics over time where the runs log them: codebook perplexity (`perplexity`), fraction of
   codes in use (`code_usage`), and the fraction of a batch in the self-reference set B+
-  (`reference_fraction`), mean +- std over seeds;
+  (`reference_fraction`), mean +- std over seeds, one panel per env as for the returns. A panel, or a
+  series in it, without data says why inside the axes (and in a note under the figure): the algorithm
+  does not log the metric, or the run has no learning update yet (its warm-up evaluations log zeros);
 - the config fields that differ between the run directories, with the sweep grids and seeds;
 - each directory's rendered episode (`python -m cpig_jax.render`): a GIF or MP4 embedded, Brax's HTML
   viewer embedded in an iframe (`srcdoc`: it is self-contained) and linked.
@@ -82,6 +85,10 @@ class Series:
         return sorted({r["seed"] for r in self.rows})
 
     @property
+    def seeds_text(self) -> str:
+        return seeds_text(len(self.seeds))
+
+    @property
     def warmup_end(self) -> int:
         """Env step of the last warm-up evaluation (its learning metrics are zeros: nothing was learnt)."""
         every = int(self.run.config["eval_every"])
@@ -117,50 +124,93 @@ def series_of(runs: list[RunDir]) -> list[Series]:
     ]
 
 
+def seeds_text(n: int) -> str:
+    return "1 seed" if n == 1 else f"{n} seeds"
+
+
+def missing_reason(s: Series, column: str) -> str | None:
+    """Why series `s` has nothing to plot for `column`, or None when it has data."""
+    if column not in s.run.columns:
+        return f"not logged by {s.run.config['algo']}"
+    after = -1 if column == "eval_return" else s.warmup_end
+    if any(r["step"] > after for r in s.rows):
+        return None
+    last = max(r["step"] for r in s.rows)
+    return f"no learning update yet: warm-up until env step {after} (last evaluation at step {last})"
+
+
 def figure_png(fig: Any) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
-def plot_panels(groups: dict[str, list[Series]], column: str, ylabel: str) -> str:
-    """One panel per group (env), every series' mean +- std of `column` on the panel's shared axes."""
+def plot_panels(groups: dict[str, list[Series]], column: str, ylabel: str) -> tuple[str, dict[str, list]]:
+    """One panel per group (env), every series' mean +- std of `column` on the panel's shared axes.
+
+    Returns the PNG data URL and, per panel, the (series label, reason) of the series it has no data of
+    (`missing_reason`); that reason is written in the axes too: in the middle of an empty panel, else in a
+    corner."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(groups), figsize=(7.5 * len(groups), 4.5), squeeze=False)
+    missing: dict[str, list] = {}
     for ax, (title, members) in zip(axes[0], groups.items(), strict=True):
+        drawn = 0
         for i, s in enumerate(members):
-            steps, mean, std = s.curve(column, after=-1 if column == "eval_return" else s.warmup_end)
-            if not len(steps):
+            reason = missing_reason(s, column)
+            if reason:
+                missing.setdefault(title, []).append((s.label, reason))
                 continue
+            steps, mean, std = s.curve(column, after=-1 if column == "eval_return" else s.warmup_end)
             colour = f"C{i % 10}"
-            ax.plot(steps, mean, color=colour, lw=2, label=f"{s.label} ({len(s.seeds)} seeds)")
+            marker = "o" if len(steps) == 1 else None  # a single evaluation is a point, not a line
+            ax.plot(steps, mean, color=colour, lw=2, marker=marker, label=f"{s.label} ({s.seeds_text})")
             ax.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.2)
+            drawn += 1
         ax.set_title(title)
         ax.set_xlabel("env steps (per seed)")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
+        notes = missing.get(title, [])
+        if drawn:
+            ax.legend(fontsize="small")
+        if notes and not drawn:
+            text = "no data\n" + "\n".join(_wrap(f"{label} - {reason}") for label, reason in notes)
+            ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", fontsize=11)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        elif notes:
+            text = "\n".join(f"no data for {label} - {reason}" for label, reason in notes)
+            ax.text(0.01, 0.01, text, transform=ax.transAxes, ha="left", va="bottom", fontsize=7)
     fig.tight_layout()
     url = figure_png(fig)
     plt.close(fig)
-    return url
+    return url, missing
 
 
-def env_groups(series: list[Series], column: str) -> dict[str, list[Series]]:
+def _wrap(text: str, width: int = 60) -> str:
+    import textwrap
+
+    return "\n".join(textwrap.wrap(text, width))
+
+
+def env_groups(series: list[Series]) -> dict[str, list[Series]]:
+    """The series by env and reward type: one panel each."""
     groups: dict[str, list[Series]] = {}
     for s in series:
-        if column in s.run.columns:
-            title = f"{s.run.config['env']} ({s.run.config['reward']})"
-            groups.setdefault(title, []).append(s)
+        groups.setdefault(f"{s.run.config['env']} ({s.run.config['reward']})", []).append(s)
     return groups
 
 
 def returns_table(series: list[Series]) -> str:
-    head = ["series", "env", "seeds", "final step", "final eval return", "best eval return", "best at step"]
+    head = [
+        "series", "env", "seeds", "seed ids", "final step", "final eval return", "best eval return",
+        "best at step",
+    ]  # fmt: skip
     body = []
     for s in series:
         steps, mean, std = s.curve("eval_return")
@@ -170,6 +220,7 @@ def returns_table(series: list[Series]) -> str:
             [
                 s.label,
                 f"{s.run.config['env']} ({s.run.config['reward']})",
+                str(len(s.seeds)),
                 ", ".join(map(str, s.seeds)),
                 str(int(steps[-1])),
                 f"{_num(mean[-1])} &plusmn; {_num(std[-1])}",
@@ -178,6 +229,18 @@ def returns_table(series: list[Series]) -> str:
             ]
         )
     return _table(head, body, escape_cells=False, table_id="returns")
+
+
+def missing_notes(column: str, missing: dict[str, list]) -> str:
+    """The figure's empty panels and series, in words under it (the same reasons as in the axes)."""
+    if not missing:
+        return ""
+    items = "".join(
+        f"<li>{html.escape(panel)}: no data for {html.escape(label)} ({html.escape(reason)})</li>"
+        for panel, notes in missing.items()
+        for label, reason in notes
+    )
+    return f'<ul class="notes" id="{column}-notes">{items}</ul>'
 
 
 def config_differences(runs: list[RunDir]) -> str:
@@ -243,14 +306,15 @@ img.plot { max-width: 100%; }
 img.episode, video.episode { max-width: 480px; }
 iframe.viewer { width: 720px; height: 500px; border: 1px solid #bbb; }
 .meta { color: #666; font-size: 13px; }
+ul.notes { color: #555; font-size: 13px; margin-top: 0; }
 """
-# Records what the browser decoded and where it put the title and the curves, for tests and a DOM reader.
+# Records what the browser decoded and where it put the title and every figure, for tests and a DOM reader.
 LOADED_HOOK = """<script>
 window.addEventListener("load", () => {
   const decoded = sel => [...document.querySelectorAll(sel)].filter(i => i.complete && i.naturalWidth > 0);
   document.body.dataset.plotsDecoded = decoded("img.plot").length;
   document.body.dataset.episodesDecoded = decoded("img.episode").length;
-  for (const el of [document.getElementById("title"), document.getElementById("eval-curves")]) {
+  for (const el of [document.getElementById("title"), ...document.querySelectorAll("img.plot")]) {
     const r = el.getBoundingClientRect();
     el.dataset.box = [r.left, r.top, r.width, r.height].map(Math.round).join(",");
   }
@@ -273,19 +337,19 @@ def build_report(run_dirs: list[Path], now: datetime.datetime | None = None) -> 
         + "</p>",
         "<h2>Evaluation return</h2>",
         f'<img class="plot" id="eval-curves" alt="eval return curves" '
-        f'src="{plot_panels(env_groups(series, "eval_return"), "eval_return", "eval return")}">',
+        f'src="{plot_panels(env_groups(series), "eval_return", "eval return")[0]}">',
         "<h2>Final and best returns (mean &plusmn; std over seeds)</h2>",
         returns_table(series),
         "<h2>Intention metrics</h2>",
     ]
     logged = False
     for column, meaning in INTENTION_METRICS.items():
-        groups = env_groups(series, column)
-        if groups:
+        if any(column in run.columns for run in runs):
             logged = True
-            url = plot_panels(groups, column, column)
+            url, missing = plot_panels(env_groups(series), column, column)
             sections.append(f"<h3>{html.escape(column)}: {html.escape(meaning)}</h3>")
             sections.append(f'<img class="plot" id="{column}" alt="{column}" src="{url}">')
+            sections.append(missing_notes(column, missing))
     if not logged:
         sections.append("<p>None of these runs logs intention metrics (no intention learner).</p>")
     sections += ["<h2>Config differences</h2>", config_differences(runs)]

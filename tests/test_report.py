@@ -23,9 +23,12 @@ HATD3_RETURNS = {0: [-30.0, -25.0, -20.0], 1: [-28.0, -27.0, -26.0], 2: [-32.0, 
 STEPS = [100, 200, 300]
 
 
-def write_run(path: Path, algo: str, sweep: list[str], seeds: int, rows: list[dict]) -> Path:
+def write_run(
+    path: Path, algo: str, sweep: list[str], seeds: int, rows: list[dict], first_seed: int = 0
+) -> Path:
     sets = ["warmup_steps=100", "eval_every=100", "total_steps=300", "batch_size=64", "n_envs=10"]
-    spec = cli_config.resolve({"env": "navigation", "algo": algo, "seeds": seeds}, sets, sweep, None)
+    flags = {"env": "navigation", "algo": algo, "seeds": seeds, "seed": first_seed}
+    spec = cli_config.resolve(flags, sets, sweep, None)
     path.mkdir()
     outputs.write_json(path / "config.json", cli_config.spec_to_json(spec))
     metrics = sorted({k for r in rows for k in r} - {"step", "seed", "wall_time", *spec.sweep_keys})
@@ -61,6 +64,26 @@ def run_dirs(tmp_path) -> list[Path]:
     return [a, b]
 
 
+EARLY_METRICS = ("perplexity", "code_usage", "reference_fraction")  # what the early CPIG run logs
+
+
+@pytest.fixture
+def early_run_dirs(tmp_path) -> list[Path]:
+    """A one-seed CPIG run (seed 5) with only its warm-up evaluation, and the HATD3 run of `run_dirs`."""
+    rows = [
+        {"step": 100, "seed": 5, "wall_time": 1.0, "eval_return": -21.0, "eval_return_std": 0.5,
+         "perplexity": 0.0, "code_usage": 0.0, "reference_fraction": 0.0}
+    ]  # fmt: skip
+    (tmp_path / "early").mkdir()
+    early = write_run(tmp_path / "early" / "cpig-early", "cpig", [], 1, rows, first_seed=5)
+    hatd3_rows = [
+        {"step": step, "seed": seed, "wall_time": 1.0, "eval_return": ret, "eval_return_std": 0.5}
+        for seed, returns in HATD3_RETURNS.items()
+        for step, ret in zip(STEPS, returns, strict=True)
+    ]
+    return [early, write_run(tmp_path / "early" / "hatd3-b", "hatd3", [], 3, hatd3_rows)]
+
+
 def table_rows(page: str, table_id: str) -> list[list[str]]:
     table = re.search(rf'<table id="{table_id}">(.*?)</table>', page, re.S).group(1)
     body = table.split("<tbody>")[1]
@@ -73,12 +96,49 @@ def test_returns_table_is_mean_and_std_over_seeds_per_sweep_point(run_dirs):
     assert list(rows) == ["cpig-a: cpig alpha=0.1", "cpig-a: cpig alpha=1", "hatd3-b: hatd3"]
     pm = " &plusmn; "
     # alpha=0.1: final (-10, -14) -> -12 +- 2; best mean at step 200: (-8, -10) -> -9 +- 1
-    assert rows["cpig-a: cpig alpha=0.1"][2:] == ["0, 1", "300", f"-12{pm}2", f"-9{pm}1", "200"]
+    assert rows["cpig-a: cpig alpha=0.1"][2:] == ["2", "0, 1", "300", f"-12{pm}2", f"-9{pm}1", "200"]
     # alpha=1: final (-5, -7) -> -6 +- 1, which is also its best
-    assert rows["cpig-a: cpig alpha=1"][3:] == ["300", f"-6{pm}1", f"-6{pm}1", "300"]
+    assert rows["cpig-a: cpig alpha=1"][4:] == ["300", f"-6{pm}1", f"-6{pm}1", "300"]
     # hatd3: final (-20, -26, -23) -> -23 +- sqrt(6); best at step 300 too (step 200: -25)
     std = f"{np.std([-20.0, -26.0, -23.0]):.4g}"
-    assert rows["hatd3-b: hatd3"][2:] == ["0, 1, 2", "300", f"-23{pm}{std}", f"-23{pm}{std}", "300"]
+    assert rows["hatd3-b: hatd3"][2:] == ["3", "0, 1, 2", "300", f"-23{pm}{std}", f"-23{pm}{std}", "300"]
+
+
+def table_head(page: str, table_id: str) -> list[str]:
+    table = re.search(rf'<table id="{table_id}">(.*?)</table>', page, re.S).group(1)
+    return re.findall(r"<th>(.*?)</th>", table.split("<tbody>")[0])
+
+
+def test_seeds_column_counts_and_seed_ids_column_lists(early_run_dirs):
+    page = report.build_report(early_run_dirs)
+    assert table_head(page, "returns")[:4] == ["series", "env", "seeds", "seed ids"]
+    rows = {r[0]: r for r in table_rows(page, "returns")}
+    assert rows["cpig-early: cpig"][2:4] == ["1", "5"]  # one seed, whose id is 5
+    assert rows["hatd3-b: hatd3"][2:4] == ["3", "0, 1, 2"]
+    assert report.seeds_text(1) == "1 seed" and report.seeds_text(3) == "3 seeds"  # the curves' legends
+
+
+def test_panels_without_data_say_why(early_run_dirs, run_dirs):
+    """CPIG before its first learning update and HATD3 (no intention learner) leave the intention panels
+    empty: the reasons are written in the axes and listed under each figure."""
+    page = report.build_report(early_run_dirs)
+    for column in EARLY_METRICS:
+        assert f'id="{column}"' in page
+        notes = re.search(rf'<ul class="notes" id="{column}-notes">(.*?)</ul>', page, re.S).group(1)
+        items = re.findall(r"<li>(.*?)</li>", notes)
+        assert len(items) == 2, items
+        assert "cpig-early: cpig" in items[0] and "no learning update yet" in items[0]
+        assert "warm-up until env step 100" in items[0]
+        assert "hatd3-b: hatd3" in items[1] and "not logged by hatd3" in items[1]
+    series = {s.label: s for s in report.series_of([report.read_run(p) for p in early_run_dirs])}
+    assert report.missing_reason(series["hatd3-b: hatd3"], "eval_return") is None
+    assert report.missing_reason(series["hatd3-b: hatd3"], "perplexity") == "not logged by hatd3"
+    # Where every series has data there is no note; HATD3's missing metrics are noted in CPIG's panel.
+    page = report.build_report(run_dirs)
+    notes = re.search(r'<ul class="notes" id="perplexity-notes">(.*?)</ul>', page, re.S).group(1)
+    assert re.findall(r"<li>(.*?)</li>", notes) == [
+        "navigation (dense): no data for hatd3-b: hatd3 (not logged by hatd3)"
+    ]
 
 
 def test_config_differences_and_sections(run_dirs):
@@ -132,3 +192,27 @@ def test_report_page_in_headless_chromium_shows_title_and_curves(run_dirs, tmp_p
     for colour in ((31, 119, 180), (255, 127, 14), (44, 160, 44)):  # matplotlib C0, C1, C2: the 3 series
         hits = np.all(np.abs(curves - colour) <= 12, axis=-1).sum()
         assert hits > 100, f"curve colour {colour}: {hits} pixels"
+
+
+def test_report_page_in_headless_chromium_shows_the_seed_columns_and_why_panels_are_empty(
+    early_run_dirs, tmp_path
+):
+    out = tmp_path / "report.html"
+    assert report.main([*map(str, early_run_dirs), "--out", str(out)]) == 0
+    size = (1000, 1400)
+    dom = browser.run(out, "--dump-dom", f"--window-size={size[0]},{size[1]}", "--hide-scrollbars")
+    figures = out.read_text().count('<img class="plot"')
+    assert figures == 1 + len(EARLY_METRICS)  # the curves and the intention metrics the runs log
+    assert f'data-plots-decoded="{figures}"' in dom
+    assert "<th>seeds</th><th>seed ids</th>" in dom
+    assert dom.count("not logged by hatd3") == 3 and dom.count("no learning update yet") == 3
+    box = [int(v) for v in re.search(r'id="perplexity"[^>]*data-box="([\d,-]+)"', dom).group(1).split(",")]
+    from PIL import Image
+
+    shot = np.asarray(Image.open(browser.screenshot(out, tmp_path / "shot.png", size)).convert("RGB"))
+    x, y, w, h = box
+    assert w > 400 and h > 200 and y + h <= size[1], f"perplexity figure at {box} is not in the screenshot"
+    # The empty panel's middle holds its "no data" text (dark pixels); an empty axes there is white/grid.
+    middle = shot[y + int(0.35 * h) : y + int(0.65 * h), x + int(0.2 * w) : x + int(0.8 * w)].astype(int)
+    dark = np.all(middle < 80, axis=-1).mean()
+    assert dark > 0.005, f"the empty perplexity panel's middle has {dark:.3%} dark (text) pixels"
