@@ -1,13 +1,13 @@
 """Training results unchanged by refactoring: fixed-seed tiny runs reproduce the committed metrics.csv.
 
-tests/data/issue15_golden/<name>.csv were written by the code before the issue-15 redesign (see the README
-there). Every column but wall_time must match: text columns exactly, numbers to a relative 2e-3. The
-programs are deterministic on one machine, but XLA's CPU code depends on the host's vector units: on this
-project's AMD EPYC machine (no AVX-512, 2026-12-18) the runs differ from the files, written on another
-machine, in the last float32 digits at first and by up to 2.7e-4 relative after 2,000 training steps
-(HATD3's evaluation reward), so an exact match would test the CPU, not the code. A change of the
-algorithm moves these numbers by far more. The off-policy runs cover warm-up and learning chunks with
-evaluation; the MAPPO run covers the on-policy path.
+tests/data/golden_metrics/<name>.csv were written by the code before the algorithm-registry redesign (commit
+9c1b1b8; see the README there). Every column but wall_time must match: text columns exactly, numbers to a
+relative 2e-3. The programs are deterministic on one machine, but XLA's CPU code depends on the host's vector
+units: on this project's AMD EPYC machine (no AVX-512, 2026-12-18) the runs differ from the files, written on
+another machine, in the last float32 digits at first and by up to 2.7e-4 relative after 2,000 training steps
+(HATD3's evaluation reward), so an exact match would test the CPU, not the code. A change of the algorithm
+moves these numbers by far more. The off-policy runs cover warm-up and learning chunks with evaluation; the
+MAPPO run covers the on-policy path.
 """
 
 import csv
@@ -18,7 +18,7 @@ import pytest
 
 from cpig_jax.run import main
 
-DATA = Path(__file__).parent / "data" / "issue15_golden"
+DATA = Path(__file__).parent / "data" / "golden_metrics"
 # The files log dense Navigation's sparse-reward metrics (eval_sparse_reward, ...) at the radius of their
 # day, 0.1; the calibrated default is 0.3 (experiments/calibrate_sparse.py), and it changes no training.
 OLD_SPARSE = ["--set", 'env_options={"cover_radius": 0.1}']
@@ -39,7 +39,7 @@ RUNS = {
         "--eval-episodes", "2", "--n-envs", "8", "--algo", "mappo", "--set", "mappo_hidden=16,16",
         "--set", "mappo_rollout_length=25",
         "--set", "mappo_epochs=2", "--checkpoint-every", "100000", *OLD_SPARSE,
-        # The pre-redesign run bootstrapped at time limits (MPE's default since session 6: no bootstrap).
+        # The pre-redesign run bootstrapped at time limits (MPE's default since commit ed72ad3: no bootstrap).
         "--set", "mappo_truncation_bootstrap=true",
     ],
 }  # fmt: skip
