@@ -28,10 +28,10 @@ def policy_loss(q_new: jax.Array, normalize: bool, floor: float = 1.0) -> jax.Ar
     """Eq. 6 (MADDPG-style): -E[Q(s, u_a ~ pi_a(o_a), u_-a from the buffer)] for one agent; `q_new`: [B].
 
     With `normalize`, divided by stop_grad(max(mean |Q|, floor)) so that eta and alpha keep their meaning
-    whatever the reward scale (CPQL / TD3+BC practice; a choice, see README). The floor matters on sparse
-    rewards: before the first reward Q is critic noise near 0, and dividing by its own size would turn that
-    noise into a unit-strength gradient that dwarfs alpha * L_ref; with the floor the Q term stays as small
-    as Q is (|loss| <= mean |Q| / floor).
+    whatever the reward scale (CPQL / TD3+BC practice; a choice, see docs/design_choices.md). The floor
+    matters on sparse rewards: before the first reward Q is critic noise near 0, and dividing by its own size
+    would turn that noise into a unit-strength gradient that dwarfs alpha * L_ref; with the floor the Q term
+    stays as small as Q is (|loss| <= mean |Q| / floor).
     """
     loss = -jnp.mean(q_new)
     if normalize:
@@ -45,7 +45,7 @@ def reference_mask(
     margin: float = 0.0,
     baseline_returns: jax.Array | None = None,
 ) -> jax.Array:
-    """Self-reference set B+ (SPEC 1.5 with a margin; README, design choices), per sample.
+    """Self-reference set B+ (docs/reference.md §1.5 with a margin; docs/design_choices.md), per sample.
 
     1 where the return-to-go R (bootstrapped at a time limit, when the learner does so) satisfies
     R >= Q(o, u_a ~ pi_a) + margin and, given `baseline_returns` (the empirical returns, same shape), where

@@ -55,7 +55,7 @@ def orthonormalize_columns(z: jax.Array) -> jax.Array:
     (`lapack_sgeqrf_ffi`) splits a batch over XLA's intra-op thread pool from inside a pool thread and
     waits for it: when as many QRs run at once as the pool has threads (2 on a 2-core machine: the seeds-
     vmapped init of two orthogonally initialised layers), every thread waits and the program hangs for
-    good (seen in gdb; README "Checkpoints, resume and stopping", "Fixed problem").
+    good (seen in gdb; docs/running.md, "Fixed problem").
     """
     m, n = z.shape
     if m < n:

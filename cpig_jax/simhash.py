@@ -7,7 +7,7 @@ al., ICML 2021) counts visits in several restricted spaces, each a subset of the
 every restricted space (a "projection") gets its own SimHash over its own dimensions, so two states that
 differ only along the dimensions a projection ignores share that projection's cell.
 
-Choices (README, Algorithms): g(s) = (s_p / scale, 1), i.e. the code of projection p is
+Choices (docs/algorithms.md): g(s) = (s_p / scale, 1), i.e. the code of projection p is
 sign(A_p s_p / scale + b_p) with A_p, b_p standard Gaussian. Tang's g without the constant 1 gives
 hyperplanes through the origin, which split a 1-D projection into only 2 cells; the offset b makes the
 cells an arrangement of k affine hyperplanes, which split a d-dimensional projection into at most

@@ -13,7 +13,7 @@ overhead_pct = (bare steps/s / env steps/s - 1) * 100: the extra time per env st
 `mjx_rows` is also the hook that experiments/bench_envs.py calls.
 
 --solver picks the MJX solver caps: "default" (each env's default caps), "asset" (the asset's own solver,
-the envs' default before issue 13) or ITERATIONSxLS_ITERATIONS.
+the envs' default before 2026-12-15) or ITERATIONSxLS_ITERATIONS.
 
 Usage: python experiments/bench_envs_mjx.py [--envs halfcheetah_2x3,...] [--batches 1,256] [--repeats 3]
        [--steps N] [--solver default|asset|4x4] [--out BENCH.md] [--smoke]

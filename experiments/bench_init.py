@@ -1,7 +1,7 @@
 """Compile and run time of the on-policy init program (`trainer.init_batch`) with either orthogonal init.
 
 MAPPO and MAT initialise their layers orthogonally. flax's initializer runs a batched LAPACK QR per layer,
-which on a 2-core CPU can deadlock XLA's intra-op thread pool (README "Fixed problem");
+which on a 2-core CPU can deadlock XLA's intra-op thread pool (docs/running.md, "Fixed problem");
 `cpig_jax.nn.orthogonal`, which they use now, orthonormalises by Gram-Schmidt instead. Each measurement
 runs in its own child process with a time limit, so a hung init is reported as such instead of stopping
 the benchmark. Settings: `paper_config(env, algo)`, all seeds vmapped in one init.

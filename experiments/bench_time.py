@@ -1,4 +1,4 @@
-"""Issue 7 in one program: the paper's Table II timings, seed scaling, env overhead, end to end, memory.
+"""In one program: the paper's Table II timings, seed scaling, env overhead, end to end, memory.
 
 Sections (each prints its rows as it goes; one markdown table is printed last and written to --out):
 1. ms per training iteration (one env step + one update of all agents, batch 256, the paper's network sizes,
@@ -13,13 +13,13 @@ Sections (each prints its rows as it goes; one markdown table is printed last an
    wall clock is projected from it (x100) unless --e2e-steps asks for more chunks to be run for real.
 4. Memory: replay-buffer bytes (computed) and the device's peak bytes in use after allocating the full
    5 seeds x 1M transitions for halfcheetah_6x1 and humanoid_17x1.
-5. Scaling over devices (issue 8): seed-iterations/s of CPIG for each device count in --scale-devices
+5. Scaling over devices: seed-iterations/s of CPIG for each device count in --scale-devices
    (default 1, 2, 4, ... up to the local device count) and each seed count in --scale-seeds, the seeds
    sharded over the devices (cpig_jax.sharding, as `run.py --devices N`).
 
 MuJoCo rows can be repeated per MJX solver setting (--solvers default,asset,4x4: ITERATIONSxLS_ITERATIONS, the
 envs' solver_iterations / ls_iterations options; "default" keeps each env's default caps, "asset" the
-asset's own solver, the envs' default before issue 13), CPIG-DM rows per denoising
+asset's own solver, the envs' default before 2026-12-15), CPIG-DM rows per denoising
 step count (--dm-steps 10,20).
 
 Timing: warm-up (compilation) excluded, `block_until_ready`, median of --repeats calls
@@ -87,7 +87,7 @@ def parse_solver(text: str) -> tuple[tuple[str, int], ...]:
 
 
 def iteration_config(env, algo, solver, n_dm, iters, smoke):
-    # Issue 7 times every algorithm at batch 256 (HATD3's HARL default would be 1000).
+    # Section 1 times every algorithm at batch 256 (HATD3's HARL default would be 1000).
     smoke_sizes = own_keys(algo, SMOKE) if smoke else {}
     overrides = {"buffer_size": 100_000, "batch_size": 256, **smoke_sizes, "eval_episodes": 1}
     env_options = parse_solver(solver)
@@ -148,7 +148,7 @@ def iteration_rows(env_names, algos, seeds, iters, repeats, smoke, solvers=("def
 
 
 def scaling_rows(env, seed_counts, device_counts, iters, repeats, smoke, solver="default"):
-    """Issue 8: CPIG seed-iterations/s with the seeds sharded over 1, 2, 4, ... devices."""
+    """Section 5: CPIG seed-iterations/s with the seeds sharded over 1, 2, 4, ... devices."""
     rows = []
     config = iteration_config(env, "cpig", solver, None, iters, smoke)
     for n_dev in device_counts:

@@ -4,7 +4,7 @@ budget) for several seeds and sweep points at once, vmapped, with the learner's 
 A static override (networks, batch, updates per step, any algorithm setting) is one compile; the traced
 points (seed, and the algorithm's sweepable keys: lr, tau, gamma, exploration noise, ...) share it.
 
-Usage (the CMAVEN diagnosis of README.md, "CMAVEN on dense Navigation"):
+Usage (the CMAVEN diagnosis of docs/algorithms.md, "CMAVEN on dense Navigation"):
   python experiments/sweep_learning_test.py cmaven --points '[{}, {"seed": 1}, {"tau": 0.01}]'
   python experiments/sweep_learning_test.py cmaven --set '{"cmaven_mi_weight": 0.0}' --points '[{}]'
 Prints one line per chunk (evaluation return per point and the named metrics), then the final value of

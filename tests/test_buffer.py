@@ -426,8 +426,8 @@ def golden_batches() -> dict[str, np.ndarray]:
 def test_sampled_batch_is_bit_identical_to_the_golden():
     golden = np.load(GOLDEN)
     got = golden_batches()
-    # Fields added after the golden was made (issue 15's episode latent, None here, and the sampled slots'
-    # t_in_episode) are new information; every field the golden holds must be unchanged.
+    # Fields added after the golden was made (the algorithm registry's episode latent, None here, and the
+    # sampled slots' t_in_episode) are new information; every field the golden holds must be unchanged.
     added = {"latent", "t_in_episode", "buf_latent"}
     assert {name.split("/")[1] for name in set(got) - set(golden.files)} <= added
     assert set(golden.files) <= set(got)

@@ -12,7 +12,7 @@ evaluations; random = -24.41 (256 episodes). Wall times: the first with 1-2 othe
 | hasac      |    17,600 | 4,000                    |       -19.17 |       -19.52 |  29 / 57 |
 | mappo      |   400,000 | 5,000 (500 rollouts x 10 epochs) | -18.54 |       -18.06 |  26 / 47 |
 | cpig_wo_cp |    17,600 | 3,000                    |       -20.37 |       -21.00 |  33 / 76 |
-(2026-12-15, after issue 12: alpha 1 by default, cpig_wo_cp 0.1; cpig_wo_cp seed 0 -20.56.)
+(2026-12-15, with alpha 1 by default and cpig_wo_cp's 0.1; cpig_wo_cp seed 0 -20.56.)
 | cpig_dm    |    17,600 | 3,000                    |       -20.04 |       -20.48 |  45 / 103 |
 | cpig_dpm   |    17,600 | 3,000                    |       -19.78 |       -20.91 |  46 / 71 |
 | cmae       |    17,600 | 8,000 critic / 4,000 actor, x 2 learners | -20.80 |     - | 385 |
@@ -22,8 +22,8 @@ compiling; seed 1 not measured.)
 | cmaven     |    17,600 | 4,000                    |       -21.12 |       -21.43 |      157 |
 (cmaven, 2026-12-18, twin utility + mixer sets and 4 updates per iteration: seeds 0-7 -21.12, -21.43,
 -20.94, -20.98, -20.77, -21.32, -20.09, -20.96 vmapped side by side; the lone seed-0 test run passes in
-157 s with one other job. With one set or 2 updates per iteration it stayed below the margin: README.md,
-"CMAVEN on dense Navigation".)
+157 s with one other job. With one set or 2 updates per iteration it stayed below the margin:
+docs/algorithms.md, "CMAVEN on dense Navigation".)
 
 Each test (seed 0) asserts final > random + 2.5; the smallest margin seen over both seeds is 3.4 (CMAVEN's:
 2.98).

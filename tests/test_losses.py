@@ -1,4 +1,5 @@
-"""CPIG losses with hand-worked values: TD target (eq. 7), policy loss (eq. 6), reference mask (SPEC 1.5)."""
+"""CPIG losses with hand-worked values: TD target (eq. 7), policy loss (eq. 6), reference mask
+(docs/reference.md §1.5)."""
 
 import jax
 import jax.numpy as jnp

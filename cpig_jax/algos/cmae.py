@@ -10,7 +10,7 @@ counts (`observe`). The goal travels with each stored step (the episode latent),
 1[cell of the reached state = goal] is computed when a batch is sampled, for every stored step: both
 learners train on all the data, each on its own reward.
 
-The task learner is HATD3 (README, Algorithms): it is the deterministic off-policy actor-critic of this
+The task learner is HATD3 (docs/algorithms.md): it is the deterministic off-policy actor-critic of this
 project (CMAE's own continuous-action runs build on MADDPG / TD3-style learners), its exploration noise
 is a fixed Gaussian that the exploration episodes replace rather than compete with (HASAC's entropy
 term would add a second exploration drive), and its learner is reused whole, twice.
@@ -119,7 +119,7 @@ def make_hasher(config, env) -> simhash.SimHash:
 
 
 def make_cmae_parts(config, env) -> CMAEParts:
-    """CMAE's functions; settings `cmae_*` (README, Algorithms) plus HATD3's for both learners."""
+    """CMAE's functions; settings `cmae_*` (docs/algorithms.md) plus HATD3's for both learners."""
     hasher = make_hasher(config, env)
     n_proj, n_bits = hasher.n_projections, hasher.n_bits
     goal_dim = n_proj + n_bits

@@ -65,7 +65,7 @@ METRICS = ("td_loss", "mi_loss", "q_tot_mean", "z_policy_loss", "z_entropy")
 
 @dataclasses.dataclass(frozen=True)
 class CMAVENSettings:
-    """The static settings of CMAVEN (sources in README.md, Algorithms)."""
+    """The static settings of CMAVEN (sources in docs/algorithms.md)."""
 
     n_latents: int = 2  # K, values of z (MAVEN noisemix configs: noise_dim 2)
     hidden: tuple[int, ...] = (256, 256)  # utility MLP widths (ReLU); the HARL baselines' width (choice)
@@ -87,7 +87,7 @@ class CMAVENSettings:
     # Clipped double Q over two utility + mixer sets (QT-Opt's remedy for targets maximised by CEM; TD3's
     # min): y uses min(Q_tot'_1, Q_tot'_2) at the online set 1's CEM-greedy a'; set 1 acts (choice, not in
     # MAVEN or FACMAC). With one set, Q_tot diverged upward at 4-8 updates per step on dense Navigation and
-    # CMAVEN stayed near random (README.md, "CMAVEN on dense Navigation").
+    # CMAVEN stayed near random (docs/algorithms.md, "CMAVEN on dense Navigation").
     twin_q: bool = True
 
     def __post_init__(self) -> None:

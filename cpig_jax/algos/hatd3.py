@@ -7,7 +7,7 @@ action where the agents updated before it already use their new policies; then t
 critics move by polyak averaging (HARL updates the targets only on actor steps, as TD3 does).
 The critic target is HARL's n-step one, y = R^(n) + gamma^m (1 - terminal) min_j Q_target_j(s_{t+m}, a'),
 from the buffer's `nstep_*` fields (`Config.n_step`; m = n unless t's episode ends sooner).
-Choices (documented in README.md, Algorithms): no LayerNorm over the raw input features by default
+Choices (documented in docs/algorithms.md): no LayerNorm over the raw input features by default
 (`Config.feature_norm` adds one; HARL's off-policy PlainMLP nets have none), no gradient clipping (HARL
 clips none off-policy), the last observation of the history as input.
 """

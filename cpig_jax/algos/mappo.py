@@ -5,7 +5,7 @@ per agent, separate parameters), then `update_rollout` computes GAE advantages f
 function V(s) on the global state, and runs `mappo_epochs` epochs of `mappo_minibatches` minibatches of
 the clipped surrogate (per agent) and the clipped Huber value loss on normalised targets (MAPPO's
 ValueNorm: running mean / std of the returns, debiased). Advantages are normalised per rollout.
-Choices (README.md, Algorithms): HARL's state-independent std = 0.5 sigmoid(w) (0.25 at start); actions are
+Choices (docs/algorithms.md): HARL's state-independent std = 0.5 sigmoid(w) (0.25 at start); actions are
 sampled unclipped and the env clips them (MAPPO/HARL practice); no feature normalisation; the value
 normaliser is updated once per rollout (MAPPO updates it per minibatch on the same returns).
 """

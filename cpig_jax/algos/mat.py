@@ -12,7 +12,7 @@ conditional ratio pi(a^m | o, a^{1:m-1}) / pi_old (or, `mat_ratio="joint"`, on t
 the agents' mean advantage); MAT's clipped Huber value loss on ValueNorm-normalised returns; one Adam over
 encoder and decoder. The std is state-independent, std = 0.5 sigmoid(w) with w a learnt vector started at 1
 (MAT's code names w `log_std`). The GAE, surrogate, value-loss, ValueNorm and Gaussian pieces are MAPPO's
-(`cpig_jax.algos.mappo`). Settings and choices: README.md, Algorithms.
+(`cpig_jax.algos.mappo`). Settings and choices: docs/algorithms.md.
 """
 
 from __future__ import annotations
@@ -377,7 +377,7 @@ def _check_mat(config: Config) -> None:
 
 _S = Setting
 # MAT's published scripts (PKU-MARL/Multi-Agent-Transformer mat/scripts/train_mpe.sh, train_mujoco.sh; rest
-# from mat/config.py; README, Algorithms). MPE: lr 7e-4, 10 epochs, clip 0.05, 1 minibatch, 25-step rollouts
+# from mat/config.py; docs/algorithms.md). MPE: lr 7e-4, 10 epochs, clip 0.05, 1 minibatch, 25-step rollouts
 # (128 envs there; 40 here so that 40 x 25 is one 1000-step evaluation period, as MAPPO). MuJoCo: lr 5e-5,
 # 10 epochs, clip 0.05, entropy 0.001, grad norm 0.5, 40 minibatches, 100-step rollouts (40 envs there; 50
 # here so that 50 x 100 divides the 10000-step evaluation period). Both: n_block 1, n_embd 64, 1 head.

@@ -6,9 +6,9 @@ its rollout length) and its builder. `register` collects the specs; the trainer,
 policies ask the registry and know no algorithm by name. The built-in algorithms register themselves when
 `cpig_jax.algos` is imported (this module's package), so any import of the registry sees them.
 
-Key namespace (README, "Config keys"): a key is either a shared `Config` field or a setting of one or more
-algorithms. A key declared by several algorithms (CPIG's settings by its variants, `harl_*` by HATD3 and
-HASAC) must be declared identically; a key may never shadow a shared field. New algorithms prefix their
+Key namespace (docs/algorithms.md, "Config keys"): a key is either a shared `Config` field or a setting of one
+or more algorithms. A key declared by several algorithms (CPIG's settings by its variants, `harl_*` by HATD3
+and HASAC) must be declared identically; a key may never shadow a shared field. New algorithms prefix their
 own keys with their name (`mappo_clip`, `hatd3_policy_delay`); CPIG's keep the paper's symbols.
 """
 

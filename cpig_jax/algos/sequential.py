@@ -16,7 +16,8 @@ import jax
 
 from cpig_jax.algos.registry import Setting, widths
 
-# Settings of HARL's learners, declared by both HATD3 and HASAC (SPEC 2; HARL MAMuJoCo defaults).
+# Settings of HARL's learners, declared by both HATD3 and HASAC (docs/reference.md §2; HARL MAMuJoCo
+# defaults).
 HARL_SETTINGS = (
     Setting(
         "harl_hidden", (256, 256), tuple[int, ...], "actor and twin-critic MLP widths (ReLU) [HARL]", widths

@@ -5,7 +5,7 @@ walkers' state layout.
 Physics, rewards, termination and reset noise follow Gymnasium's v5 single-agent envs (half_cheetah_v5,
 hopper_v5, humanoid_v5); agent partitions, neighbour graphs (agent_obsk = 1) and observation order follow
 Gymnasium-Robotics MaMuJoCo (mujoco_multi.py / obsk.py). The global state is Gymnasium's single-agent
-observation. Sparse rewards are this project's choice (SPEC section 4); they depend on the progress
+observation. Sparse rewards are this project's choice (docs/reference.md §4); they depend on the progress
 x - x_init (root x since reset), which Gymnasium's observation leaves out, so with reward="sparse" the global
 state ends with that progress (one more entry, after every entry the agent observations index) and the
 sparse reward is a function of the reached global state and the action.

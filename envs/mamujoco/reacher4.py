@@ -1,4 +1,4 @@
-"""Reacher4 2x1 on MJX: the CPIG paper's own exploration task (SPEC section 4; details are choices).
+"""Reacher4 2x1 on MJX: the CPIG paper's own exploration task (docs/reference.md §4; details are choices).
 
 The two-link reacher arm of Gymnasium (agent 0 drives joint0, agent 1 drives joint1) must touch four fixed
 targets at radius `target_radius` and angles 45/135/225/315 degrees. Dense reward: -min_j |tip - target_j|

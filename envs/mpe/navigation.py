@@ -15,7 +15,8 @@ Matches mpe2 1.1.1:
   step where every landmark has an agent closer than `cover_radius` (the paper's "all targets" reading);
   `"landmark"`: +1 per covered landmark (per-target credit, as Roy et al. 2020's sparse spread). The
   defaults come from `experiments/calibrate_sparse.py` by a rule fixed before any learner ran on them
-  (README, "Sparse MPE calibration"); `sparse_credit="all", cover_radius=0.1` is the original definition;
+  (docs/environments.md, "Sparse MPE calibration"); `sparse_credit="all", cover_radius=0.1` is the original
+  definition;
 - reset: agent and landmark positions uniform in [-1, 1]^2, velocities and comm zero; 25 steps per episode.
 
 Landmarks neither move nor collide here, so the physics runs on the agents only (landmarks receive and exert

@@ -17,7 +17,7 @@ blue. Matches mpe2 1.1.1:
 - sparse reward (this project's; the paper states a success reward without its threshold):
   `sparse_credit="all"`: +1 on a step where every agent is closer than `goal_radius` to its own target
   (equivalently: every L_i > -goal_radius); `"agent"`: +1 per agent at its target (per-target credit). The
-  defaults come from `experiments/calibrate_sparse.py` (README, "Sparse MPE calibration");
+  defaults come from `experiments/calibrate_sparse.py` (docs/environments.md, "Sparse MPE calibration");
   `sparse_credit="all", goal_radius=0.1` is the original definition;
 - reset: goals uniform over the 3 landmarks, positions uniform in [-1, 1]^2, velocities and comm zero;
   25 steps per episode.
