@@ -39,6 +39,8 @@ INTENTION_METRICS = {
     "perplexity": "codebook perplexity (codes in effective use)",
     "code_usage": "fraction of codes used in a batch",
     "reference_fraction": "fraction of a batch in the reference set B+",
+    "action_std_z": "std of the policy's actions over fresh noise draws z (mask on, no exploration noise)",
+    "action_std_total": "std of the exploring actions over everything acting draws (z, mask, Gaussian noise)",
 }
 EPISODE_GLOBS = ("episode*.gif", "episode*.mp4", "episode*.html")
 

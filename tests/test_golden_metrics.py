@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cpig_jax.policies import STD_METRICS
 from cpig_jax.run import main
 
 DATA = Path(__file__).parent / "data" / "golden_metrics"
@@ -45,6 +46,11 @@ RUNS = {
 }  # fmt: skip
 
 
+# Columns the files predate: the behaviour-policy stds (cpig_jax.policies.action_std), computed with a key
+# folded from the update key, so the learning keys, and every number in the files, are unchanged.
+NEW_COLUMNS = STD_METRICS
+
+
 def read_rows(path: Path) -> list[dict[str, str]]:
     with path.open() as f:
         return [{k: v for k, v in row.items() if k != "wall_time"} for row in csv.DictReader(f)]
@@ -57,7 +63,8 @@ def test_fixed_seed_run_reproduces_the_pre_redesign_metrics(name, tmp_path, caps
     assert main([*RUNS[name], "--out", str(out)]) == 0, capsys.readouterr().err
     golden, now = read_rows(DATA / f"{name}.csv"), read_rows(out / "metrics.csv")
     assert [r["step"] for r in now] == [r["step"] for r in golden]
-    assert list(now[0]) == list(golden[0])  # the same columns in the same order
+    # the same columns in the same order, plus only the diagnostics logged since the files were written
+    assert [c for c in now[0] if c not in NEW_COLUMNS] == list(golden[0])
     for before, after in zip(golden, now, strict=True):
         changed = {k: (before[k], after[k]) for k in before if not same(before[k], after[k])}
         assert not changed, f"step {before['step']}: {changed}"

@@ -48,6 +48,7 @@ def run_dirs(tmp_path) -> list[Path]:
                     "step": step, "seed": seed, "alpha": alpha, "wall_time": 1.0, "eval_return": ret,
                     "eval_return_std": 0.5, "perplexity": 1.0 + i * alpha * learnt,
                     "code_usage": 0.2 * learnt, "reference_fraction": 0.05 * i,
+                    "action_std_z": 0.02 * learnt, "action_std_total": 0.1 * learnt,
                 }
             )  # fmt: skip
     hatd3_rows = [

@@ -4,6 +4,9 @@ One `update` is Algorithm 1's learning step: update the intention learner (eqs. 
 agent's policy with the policy and self-reference losses (eqs. 6, 12), then the critics (eq. 7), then
 the target and EMA networks. The variants differ only in static switches:
 `use_intention` (w/o-IG), `use_reference` (w/o-SR) and the policy class (w/o-CP, DM, DPM).
+
+Every update also logs how stochastic the behaviour policy is (`action_std_z`, `action_std_total`;
+`behaviour_std`).
 """
 
 from __future__ import annotations
@@ -32,7 +35,15 @@ from cpig_jax.buffer import Batch
 from cpig_jax.config import REFERENCE_LOSSES, SELECTIONS, Config, ConfigError, HParams
 from cpig_jax.critics import TwinCritic, make_twin_critic
 from cpig_jax.optim import adam, init_opt, tree_ema
-from cpig_jax.policies import PolicyModel, make_policy, select_candidate
+from cpig_jax.policies import (
+    STD_DRAWS,
+    STD_METRICS,
+    STD_STATES,
+    PolicyModel,
+    action_std,
+    make_policy,
+    select_candidate,
+)
 from envs.core import MultiAgentEnv
 
 METRICS = (
@@ -46,7 +57,8 @@ METRICS = (
     "recon_loss",
     "perplexity",
     "code_usage",
-)
+) + STD_METRICS
+STD_KEY = 0x5D  # folded into the update key for the stochasticity metrics: the learning keys are untouched
 
 
 @struct.dataclass
@@ -293,6 +305,32 @@ def make_cpig(
         tail = jnp.where(batch.tail_truncated, hp.gamma**batch.steps_to_tail * tail_q, 0.0)
         return batch.returns_to_go + jax.lax.stop_gradient(tail)
 
+    def behaviour_std(learner: CPIGLearner, batch: Batch, key: jax.Array, hp: HParams) -> dict:
+        """How stochastic the acting policy is, on the batch's first STD_STATES states, STD_DRAWS draws each
+        (`policies.action_std`: mean over states, agents and the agents' real action dims of the std over
+        the draws). `action_std_z`: fresh noise z only (consistency noise u^T, or the DDPM / DPM-Solver
+        noise), mask M = 1, no exploration noise; exactly 0 for w/o-CP's deterministic MLP.
+        `action_std_total`: `act(explore=True)` itself, so fresh z, fresh mask draws, the Gaussian
+        exploration noise, the clip to [-1, 1] (and the critic's choice where train_candidates > 1)."""
+        hist = batch.obs_history[:STD_STATES]  # [S, n_agents, h, obs_dim]
+        states = batch.global_state[:STD_STATES]
+        psi = infer_psi(learner, jnp.swapaxes(hist, 0, 1))  # [n_agents, S, m]
+        obs = jnp.swapaxes(hist[..., -1, :], 0, 1)  # [n_agents, S, obs_dim]
+        ones = jnp.ones(obs.shape[:2])
+
+        def z_only(k):  # -> [n_agents, S, A]
+            return over_agents(policy.sample)(learner.actor, obs, psi, ones, jax.random.split(k, n_agents))
+
+        def behaviour(k):  # -> [S, n_agents, A]
+            keys = jax.random.split(k, hist.shape[0])
+            return jax.vmap(lambda o, s, kk: act(learner, o, s, kk, hp, True))(hist, states, keys)
+
+        z_key, total_key = jax.random.split(key)
+        return {
+            "action_std_z": action_std(z_only, z_key, STD_DRAWS, action_mask[:, None]),
+            "action_std_total": action_std(behaviour, total_key, STD_DRAWS, action_mask),
+        }
+
     def update(learner: CPIGLearner, batch: Batch, key: jax.Array, hp: HParams):
         code_key, mask_key, actor_key, critic_key, tail_key = jax.random.split(key, 5)
         metrics = {}
@@ -310,7 +348,8 @@ def make_cpig(
             learner, batch, reference_returns, psi, masks[0], actor_key, hp
         )
         learner, critic_metrics = update_critics(learner, batch, psi_next, masks[1], critic_key, hp)
-        return learner, {**metrics, **actor_metrics, **critic_metrics}
+        std_metrics = behaviour_std(learner, batch, jax.random.fold_in(key, STD_KEY), hp)
+        return learner, {**metrics, **actor_metrics, **critic_metrics, **std_metrics}
 
     return Algorithm(name=name, init=init, act=act, update=update, metric_names=METRICS)
 

@@ -7,7 +7,8 @@ squashed-Gaussian policies are updated one after another in a fresh random order
 maximising min_j Q_j(s, a) - alpha_i log pi_i at the joint action where the agents updated before it already
 act with their new policies; each agent's temperature alpha_i is tuned towards the target entropy -|A_i|
 right after its policy step, and the critic's joint temperature alpha_c towards -sum_i |A_i| (HARL's two
-kinds of alpha); then the target critics move by polyak averaging.
+kinds of alpha); then the target critics move by polyak averaging. Every update also logs the std of the
+sampled actions (`action_std_z`, `action_std_total`; `sampled_action_std`), CPIG's stochasticity metrics.
 Alpha starts at `hasac_alpha_init` = 1 (HARL's code starts log alpha at 0 when auto-tuning).
 Choices (README.md, Algorithms): no LayerNorm over the raw input features by default
 (`Config.feature_norm` adds one; HARL's off-policy PlainMLP nets have none), no gradient clipping, the last
@@ -32,9 +33,11 @@ from cpig_jax.buffer import Batch
 from cpig_jax.config import Config, ConfigError, HParams
 from cpig_jax.nn import MLP
 from cpig_jax.optim import adam, init_opt, tree_ema
+from cpig_jax.policies import STD_DRAWS, STD_METRICS, STD_STATES, action_std
 from envs.core import MultiAgentEnv
 
-METRICS = ("critic_loss", "actor_loss", "q_mean", "entropy", "alpha", "critic_alpha")
+METRICS = ("critic_loss", "actor_loss", "q_mean", "entropy", "alpha", "critic_alpha") + STD_METRICS
+STD_KEY = 0x5D  # folded into the update key for the stochasticity metrics: the learning keys are untouched
 NO_CLIP = math.inf  # HARL's off-policy learners do not clip gradients
 OPTIMIZER = adam(NO_CLIP)  # every actor and critic of the learner (stateless, so built once here)
 LOG_2 = math.log(2.0)
@@ -227,6 +230,15 @@ def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
         return learner, {"actor_loss": jnp.mean(metrics["actor_loss"]), "q_mean": jnp.mean(metrics["q_mean"]),
                          "entropy": entropy}  # fmt: skip
 
+    def sampled_action_std(learner: HASACLearner, batch: Batch, key: jax.Array) -> dict:
+        """The std of the exploring actions (`policies.action_std`, as CPIG logs it): STD_DRAWS fresh
+        squashed-Gaussian samples tanh(mean + std z) at each of the batch's first STD_STATES observations,
+        averaged over states, agents and the agents' real action dims. HASAC explores with that sample
+        alone (no added noise, no clip beyond tanh), so `action_std_total` is the same number."""
+        obs = jnp.swapaxes(batch.obs[:STD_STATES], 0, 1)  # [n_agents, S, obs_dim]
+        std = action_std(lambda k: sample_all(learner.actor, obs, k)[0], key, STD_DRAWS, action_mask[:, None])
+        return {"action_std_z": std, "action_std_total": std}
+
     def update(learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams):
         critic_key, actor_key = jax.random.split(key)
         learner, critic_loss = update_critic(learner, batch, critic_key, hp)
@@ -234,6 +246,7 @@ def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
         learner = learner.replace(critic_target=tree_ema(learner.critic_target, learner.critic, 1.0 - hp.tau))
         metrics.update(critic_loss=critic_loss, alpha=jnp.mean(jnp.exp(learner.log_alpha)),
                        critic_alpha=jnp.exp(learner.critic_log_alpha))  # fmt: skip
+        metrics.update(sampled_action_std(learner, batch, jax.random.fold_in(key, STD_KEY)))
         return learner, metrics
 
     return Algorithm(name="hasac", init=init, act=act, update=update, metric_names=METRICS)
