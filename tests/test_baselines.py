@@ -406,8 +406,10 @@ def test_nstep_td_target_hand_values():
 
 
 def test_n_step_validation():
-    with pytest.raises(ConfigError, match="n_step=3: only hatd3, hasac use n-step; algo=cpig needs 1"):
-        validate(Config(algo="cpig", n_step=3))
+    n_step_algos = "cpig, cpig_wo_cp, cpig_wo_ig, cpig_wo_sr, cpig_dm, cpig_dpm, hatd3, hasac"
+    with pytest.raises(ConfigError, match=f"n_step=3: only {n_step_algos} use n-step; algo=mappo needs 1"):
+        validate(Config(algo="mappo", n_step=3))
+    assert validate(Config(algo="cpig", n_step=3)).n_step == 3  # CPIG's critic target reads n-step too
     with pytest.raises(ConfigError, match="n_step=0: must be an integer >= 1"):
         validate(Config(algo="hatd3", n_step=0))
     with pytest.raises(ConfigError, match="n_step=100: must be < the buffer's steps per env"):

@@ -3,7 +3,8 @@
 - self-reference moves the executed one-step actions toward the reference actions (CPIG vs w/o-SR),
 - B+ is empty on a sparse task before any reward and takes rewarded transitions once they exist,
 - evaluation with action selection executes the candidate the critic prefers,
-- w/o-IG feeds no random mask bit.
+- w/o-IG feeds no random mask bit,
+- the n-step critic target (`Config.n_step`) sees a reward n - 1 steps ahead that the 1-step one misses.
 """
 
 import functools
@@ -20,6 +21,7 @@ from cpig_jax.buffer import make_replay_buffer
 from cpig_jax.config import Config, make_hparams
 from cpig_jax.policies import select_candidate
 from cpig_jax.types import Transition
+from tests.toy_env import ToyEnv, ToyState
 
 TINY = dict(
     n_envs=4,
@@ -221,3 +223,81 @@ def test_without_intentions_the_policy_sees_no_random_mask_bit():
         for p in (0.0, 1.0)
     ]
     assert not np.allclose(acts[0], acts[1])  # CPIG itself does mask its guidance at random
+
+
+class SparseToy(ToyEnv):
+    """ToyEnv (x counts up by 1 a step, 4-step episodes) with one reward, 1 at episode step 2, and no
+    termination: every episode ends by its time limit."""
+
+    def step_state(self, state, actions):
+        reward = (state.step == 2).astype(jnp.float32)
+        return ToyState(state.x + 1.0, state.step + 1), reward, jnp.zeros((), bool)
+
+
+class StateCritic(NamedTuple):
+    """Twin critics with no parameters: Q_i(s, u) = w_i s[0] (the joint action ignored)."""
+
+    w: tuple[float, float]
+
+    def init(self, key, state, joint_action):
+        return {}
+
+    def apply(self, params, state, joint_action):
+        lead = jnp.broadcast_shapes(state.shape[:-1], joint_action.shape[:-2])
+        x0 = jnp.broadcast_to(state[..., 0], lead)
+        return jnp.stack([self.w[0] * x0, self.w[1] * x0])
+
+
+def sparse_toy_batches(n_step: int):
+    """One env of SparseToy, 12 random steps (three episodes), a 512-sample batch with `n_step` windows."""
+    env = SparseToy()
+    buffer = make_replay_buffer(env, 64, 1, 2, n_step)
+
+    @jax.jit
+    def fill(key):
+        reset_key, loop_key, sample_key = jax.random.split(key, 3)
+        env_state, ts = jax.vmap(env.reset)(jax.random.split(reset_key, 1))
+
+        def body(carry, k):
+            buf, env_state, ts = carry
+            actions = jax.vmap(env.random_actions)(jax.random.split(k, 1))
+            new_state, new_ts = jax.vmap(env.step)(env_state, actions, jax.random.split(k, 1))
+            buf = buffer.add(buf, Transition(ts.global_state, ts.obs, env_state.step, actions, new_ts), 0.99)
+            return (buf, new_state, new_ts), None
+
+        (buf, _, _), _ = jax.lax.scan(body, (buffer.init(), env_state, ts), jax.random.split(loop_key, 12))
+        return buffer.sample(buf, sample_key, 512, 0.99)
+
+    return env, fill(jax.random.key(0))
+
+
+@pytest.mark.parametrize("w", [(0.0, 0.0), (1.0, 2.0)])
+def test_nstep_critic_target_sees_a_reward_the_one_step_target_does_not(w):
+    """CPIG's critic loss on SparseToy, with critics Q_i = w_i s[0] (min = w_1 s[0], x >= 0): the 3-step
+    target of a step at episode index tau is y = sum_{k<m} gamma^k r_{t+k} + gamma^m w_1 x0(s_{t+m}),
+    m = min(3, 4 - tau) (the window stops at the time limit, which bootstraps), x0(s_{t+m}) = x0(s_t) + m;
+    the one reward (at index 2) gives R = gamma^(2 - tau) for tau <= 2, 0 at tau = 3. The 1-step target
+    r_t + gamma w_1 (x0 + 1) sees it only at tau = 2. With w = 0 (no bootstrap): y = gamma^2 at tau = 0.
+    The loss is sum_i mean((w_i x0(s_t) - y)^2), by hand from the batch's states and episode indices."""
+    gamma = 0.99
+    losses = {}
+    for n_step in (1, 3):
+        env, batch = sparse_toy_batches(n_step)
+        config = Config(**TINY).replace(batch_size=512)
+        algo = make_cpig(config, env, critic=StateCritic(w))
+        hp = make_hparams(config)
+        _, metrics = jax.jit(algo.update)(algo.init(jax.random.key(0), hp), batch, jax.random.key(1), hp)
+        tau = np.asarray(batch.t_in_episode)
+        assert set(tau.tolist()) == {0, 1, 2, 3}
+        x0 = np.asarray(batch.global_state)[:, 0].astype(np.float64)
+        m = np.minimum(n_step, 4 - tau)
+        reward_ahead = (2 - tau >= 0) & (2 - tau < m)  # the reward at index 2 lies in the window
+        ret = np.where(reward_ahead, gamma ** (2 - tau), 0.0)
+        y = ret + gamma**m * w[0] * (x0 + m)
+        hand = sum(np.mean((wi * x0 - y) ** 2) for wi in w)
+        np.testing.assert_allclose(float(metrics["critic_loss"]), hand, rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(batch.nstep_reward), ret, rtol=1e-6)  # the premise
+        losses[n_step] = float(metrics["critic_loss"])
+        if w == (0.0, 0.0):  # y = R: at tau = 0 the 3-step target is gamma^2, the 1-step one 0
+            assert np.all(ret[tau == 0] == (gamma**2 if n_step == 3 else 0.0))
+    assert not np.isclose(losses[1], losses[3])

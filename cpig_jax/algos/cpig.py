@@ -5,8 +5,12 @@ agent's policy with the policy and self-reference losses (eqs. 6, 12), then the 
 the target and EMA networks. The variants differ only in static switches:
 `use_intention` (w/o-IG), `use_reference` (w/o-SR) and the policy class (w/o-CP, DM, DPM).
 
-Every update also logs how stochastic the behaviour policy is (`action_std_z`, `action_std_total`;
-`behaviour_std`).
+The critic target is eq. 7 generalised to the n-step target of the HARL baselines (`Config.n_step`,
+default 1 = eq. 7 exactly): y = sum_{k<m} gamma^k r_{t+k} + gamma^m (1 - terminal) min_i Q_target_i(s_{t+m},
+u'_{t+m}), u' from the EMA policies at the observations m steps ahead with the intentions of those
+histories; m = n unless t's episode ends sooner (a time-limit truncation bootstraps), from the buffer's
+`nstep_*` fields as HATD3 and HASAC read them. Every update also logs how stochastic the behaviour policy
+is (`action_std_z`, `action_std_total`; `behaviour_std`).
 """
 
 from __future__ import annotations
@@ -267,13 +271,17 @@ def make_cpig(
         return learner, metrics
 
     def update_critics(learner: CPIGLearner, batch: Batch, psi_next, masks, key: jax.Array, hp: HParams):
-        """Eq. 7 with clipped double-Q; next actions from the EMA policies at the next observations."""
-        next_obs = jnp.swapaxes(batch.next_obs, 0, 1)
+        """Eq. 7 with clipped double-Q, n-step (module docstring): the bootstrap actions come from the EMA
+        policies at the observations m steps ahead, `psi_next` the intentions of those histories. With
+        n_step = 1 the n-step fields are r, gamma (1 - terminal), s' and o', so this is eq. 7 itself."""
+        next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
         keys = jax.random.split(key, n_agents)
         next_actions = over_agents(policy.sample)(learner.actor_ema, next_obs, psi_next, masks, keys)
         next_actions = jnp.swapaxes(next_actions * action_mask[:, None], 0, 1)  # [B, n_agents, A]
-        next_q = critic.apply(learner.critic_target, batch.next_global_state, next_actions)
-        target = losses.td_target(batch.reward, batch.terminal, next_q, hp.gamma)
+        next_q = critic.apply(learner.critic_target, batch.nstep_global_state, next_actions)
+        # R^(n) + gamma^m (1 - terminal) min_i Q_target_i: hatd3.nstep_td_target's formula, not imported
+        # from there so that the registry keeps its order (CPIG's names first).
+        target = batch.nstep_reward + batch.nstep_discount * jnp.min(next_q, axis=0)
 
         def loss_fn(params):
             return losses.critic_loss(critic.apply(params, batch.global_state, batch.actions), target)
@@ -293,6 +301,8 @@ def make_cpig(
 
         The stored return-to-go stops at the time limit while Q bootstraps through it, so without this tail
         R >= Q would hold for nearly every old sample of a time-limited task (a choice; see README).
+        It is the critic target's bootstrap (EMA policies, min over the target critics) with m = the steps
+        to the episode's end rather than n_step, so R and Q compare like with like at any n_step.
         """
         if not config.reference_bootstrap:
             return batch.returns_to_go
@@ -338,7 +348,7 @@ def make_cpig(
             learner, metrics = update_intention(learner, batch, hp, code_key)
         else:
             metrics = {k: jnp.zeros(()) for k in ("vq_loss", "recon_loss", "perplexity", "code_usage")}
-        histories = jnp.stack([batch.obs_history, batch.next_obs_history, batch.tail_obs_history])
+        histories = jnp.stack([batch.obs_history, batch.nstep_obs_history, batch.tail_obs_history])
         psi, psi_next, psi_tail = infer_psi(learner, jnp.moveaxis(histories, 2, 0)).swapaxes(0, 1)
         masks = guidance_masks(mask_key, hp, (3, n_agents, batch.reward.shape[0]))
         reference_returns = batch.returns_to_go
@@ -455,6 +465,7 @@ for _name, (_kwargs, _defaults) in VARIANTS.items():
             settings=SETTINGS,
             traced=TRACED,
             defaults=_defaults,
+            n_step=True,  # n-step critic targets (module docstring); Config.n_step defaults to 1
             validate=_check_schedules,
         )
     )
