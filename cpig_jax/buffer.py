@@ -28,6 +28,7 @@ Layout (per seed): arrays of shape [capacity_per_env, n_envs, ...], written toge
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from cpig_jax.types import Batch, Transition
@@ -151,9 +153,14 @@ class BufferSpec:
 
     @property
     def side(self) -> int:
-        """Side-table rows per env: truncations are >= L slots apart, so C // L + 2 rows outlive every slot
-        that refers to them."""
-        return self.capacity // self.episode_length + 2
+        """Side-table rows per env (`side_rows`)."""
+        return side_rows(self.capacity, self.episode_length)
+
+
+def side_rows(capacity: int, episode_length: int) -> int:
+    """Side-table rows per env: truncations are >= L slots apart, so C // L + 2 rows outlive every slot that
+    refers to them."""
+    return capacity // episode_length + 2
 
 
 def init_state(spec: BufferSpec) -> BufferState:
@@ -360,6 +367,49 @@ def sample(spec: BufferSpec, buf: BufferState, key: jax.Array, batch_size: int, 
         latent=jax.tree.map(lambda b: b[t, col], buf.latent),
     )
     return Batch(**fields, **nstep_targets(spec, buf, t, col, jnp.asarray(gamma, jnp.float32), fields))
+
+
+_SIDE_FIELDS = ("final_state", "final_obs")  # [S, E, ...]; final_head, head and size have no slot axis
+_UNSLOTTED = ("final_head", "head", "size")
+
+
+def resize(buf: BufferState, capacity: int, side: int) -> BufferState:
+    """One seed's buffer with `capacity` slots per env and `side` side-table rows (`side_rows`).
+
+    Only for a buffer that has never wrapped and stays unfilled, `head == size < capacity` before and
+    after (the caller checks, see `never_wrapped`): slots 0..size-1 and the side rows in use are kept, the
+    rest is what `init_state` puts there. A buffer sampled while unfilled draws the same slots whatever
+    its capacity, so the result is exactly the state a `capacity`-slot buffer would be in after the same
+    steps (this is how a checkpoint whose buffer was capped at another run length, see
+    `Config.replay_capacity`, is restored: `checkpoint.restore`)."""
+
+    def fit(x: jax.Array, rows: int, fill: float) -> jax.Array:
+        if rows <= x.shape[0]:
+            return x[:rows]
+        return jnp.concatenate([x, jnp.full((rows - x.shape[0], *x.shape[1:]), fill, x.dtype)])
+
+    changes = {}
+    for field in dataclasses.fields(buf):
+        name, value = field.name, getattr(buf, field.name)
+        if name in _UNSLOTTED:
+            continue
+        rows = side if name in _SIDE_FIELDS else capacity
+        fill = NOT_YET if name == "returns_to_go" else 0
+        changes[name] = jax.tree.map(lambda x, rows=rows, fill=fill: fit(x, rows, fill), value)
+    return buf.replace(**changes)
+
+
+def never_wrapped(buf: BufferState, capacity: int, side: int) -> bool:
+    """Whether `resize(buf, capacity, side)` is exact: every buffer (a leading run axis is fine) has
+    written its slots in order from 0 without filling, and fits the new sizes unfilled."""
+    size, head = np.asarray(buf.size), np.asarray(buf.head)
+    old = buf.global_state.shape[-3]  # [..., C, E, state_dim]
+    return bool(
+        np.all(size == head)
+        and np.all(size < old)
+        and np.all(size < capacity)
+        and np.all(np.asarray(buf.final_head) < side)
+    )
 
 
 # ----- the constructor -----

@@ -136,6 +136,23 @@ class Config:
     def warmup_chunks(self) -> int:
         return 0 if self.on_policy else math.ceil(self.warmup_steps / self.eval_every)
 
+    def replay_capacity(self, episode_length: int) -> int:
+        """Replay slots per env that a run of this config gets: never more than it can fill.
+
+        buffer_size // n_envs, capped at the steps per env the run takes (n_chunks x iters_per_chunk; one
+        slot per env per iteration) plus one, and never below 2 episodes or n_step + 1 slots (validate's
+        minimum). The spare slot keeps a capped buffer from ever filling, so it samples exactly the slots
+        the uncapped buffer would (see `buffer.sample_slots`): the cap changes memory, not results. The
+        config keeps the user's buffer_size; this is derived from it when the trainer is built
+        (`cpig_jax.run`), and a resumed run with more --steps gets the larger buffer (`buffer.resize`)."""
+        per_env = self.buffer_size // self.n_envs
+        steps_per_env = self.n_chunks * self.iters_per_chunk
+        return min(per_env, max(steps_per_env + 1, 2 * episode_length, self.n_step + 1))
+
+    def replay_buffer_size(self, episode_length: int) -> int:
+        """Transitions per seed the run's replay buffer holds: `replay_capacity` x n_envs (<= buffer_size)."""
+        return self.replay_capacity(episode_length) * self.n_envs
+
     def replace(self, **changes: Any) -> Config:
         """A copy with `changes` (fields or algorithm settings) applied."""
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}

@@ -3,6 +3,10 @@
 metrics.csv is the source of truth for the curves: one row per evaluation per run (sweep point x seed),
 appended and flushed after every chunk; summary.json and curve.png are recomputed from its rows.
 Floats are written with `repr`, so a value read back is bit-identical to the float32 it came from.
+
+A write that fails (disk full, no permission, I/O error) raises `WriteError`, one line naming the file,
+what was being written, about how many bytes it needs and how many are free there; it leaves no partial
+file behind (an atomic write removes its temporary, an append is cut back to the rows before it).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import json
 import math
 import os
 import platform
+import shutil
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -42,14 +47,51 @@ def human_bytes(n: float) -> str:
     raise AssertionError("unreachable")
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write then rename, so a reader (or a crash) never sees half a file."""
+class WriteError(Exception):
+    """An output or checkpoint could not be written (disk full, permissions, I/O error)."""
+
+
+def free_bytes(path: Path) -> int | None:
+    """Bytes free for this user on the filesystem that holds `path` (or its nearest existing parent)."""
+    path = Path(path).absolute()
+    for candidate in (path, *path.parents):
+        if candidate.exists():
+            try:
+                return shutil.disk_usage(candidate).free
+            except OSError:
+                return None
+    return None
+
+
+def os_reason(err: BaseException) -> str:
+    """The one-line cause of a failed write: the OS's words for an OSError, else the error's own text."""
+    if isinstance(err, OSError) and err.strerror:
+        return err.strerror
+    return " ".join(str(err).split())[:200] or type(err).__name__
+
+
+def write_error(path: Path, what: str, err: BaseException, need: int | None) -> WriteError:
+    """The WriteError for `err` while writing `what` to `path`, with the space it needs and the space free."""
+    free = free_bytes(path)
+    space = []
+    if need is not None:
+        space.append(f"needs about {human_bytes(need)}")
+    space.append(f"{human_bytes(free)} free there" if free is not None else "free space unknown")
+    return WriteError(f"cannot write {what} to {path}: {os_reason(err)} ({', '.join(space)})")
+
+
+def write_text_atomic(path: Path, text: str, what: str | None = None) -> None:
+    """Write then rename, so a reader (or a crash) never sees half a file; WriteError when it fails."""
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise write_error(path, what or path.name, err, len(text.encode())) from None
 
 
 def write_json(path: Path, obj: Any) -> None:
@@ -103,11 +145,22 @@ class MetricsCSV:
         self.path, self.header = path, header
 
     def append(self, rows: list[dict[str, Any]]) -> None:
-        new = not self.path.exists() or self.path.stat().st_size == 0
-        with open(self.path, "a") as f:
-            f.write(format_rows(rows, self.header, with_header=new))
-            f.flush()
-            os.fsync(f.fileno())
+        """Append `rows`, fsynced; on a failed write the file is cut back to what it was (WriteError)."""
+        before = self.path.stat().st_size if self.path.exists() else 0
+        text = format_rows(rows, self.header, with_header=before == 0)
+        try:
+            with open(self.path, "a") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as err:
+            try:
+                os.truncate(self.path, before)  # no half row: the file ends where the last whole append did
+            except OSError:
+                pass  # read_rows drops a last line without its newline anyway
+            steps = sorted({int(r["step"]) for r in rows})
+            what = f"{self.path.name} (the rows of env step {', '.join(map(str, steps))})"
+            raise write_error(self.path, what, err, len(text.encode())) from None
 
     def rewrite(self, rows: list[dict[str, Any]]) -> None:
         write_text_atomic(self.path, format_rows(rows, self.header, with_header=True))
@@ -201,7 +254,8 @@ def plot_curve(rows: list[dict[str, Any]], sweep_keys: tuple[str, ...], path: Pa
     for point, group in group_by_point(rows, sweep_keys).items():
         steps, means, stds = eval_curve(group)
         n_seeds = len({r["seed"] for r in group})
-        label = ", ".join(filter(None, [point_label(sweep_keys, point), f"mean +- std over {n_seeds} seeds"]))
+        over = f"mean +- std over {n_seeds} seeds" if n_seeds != 1 else "1 seed"
+        label = ", ".join(filter(None, [point_label(sweep_keys, point), over]))
         (line,) = ax.plot(steps, means, label=label)
         ax.fill_between(steps, means - stds, means + stds, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("env steps (per seed)")
@@ -211,6 +265,11 @@ def plot_curve(rows: list[dict[str, Any]], sweep_keys: tuple[str, ...], path: Pa
     ax.legend(fontsize="small")
     fig.tight_layout()
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise write_error(path, path.name, err, None) from None
+    finally:
+        plt.close(fig)

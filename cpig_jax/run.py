@@ -6,8 +6,27 @@ steps for all (sweep point, seed) runs at once. After each chunk its metrics row
 metrics.csv (fsynced), then, when due, the full state is checkpointed. SIGINT/SIGTERM only set a flag:
 the current chunk finishes, is recorded and checkpointed, and the process exits 130/143.
 
-Exit status: 0 done; 1 non-finite loss or parameters (the last good checkpoint is kept); 2 bad flags,
-config, or a refused checkpoint; 130 / 143 stopped by SIGINT / SIGTERM after saving a checkpoint.
+The replay buffer is never larger than the run can fill: it holds min(buffer_size, the transitions the
+run adds per seed + one slot per env) (`Config.replay_capacity`; at least 2 episodes per env), so a
+2,000-step run allocates 2,000-odd transitions, not the default 1M. config.json keeps the given
+buffer_size; the cap is derived from it and the run's length, and the start line states it. A capped
+buffer never fills, so it samples exactly what the full-size one would: results do not change. `--resume
+DIR --steps N` past the cap grows the buffer to the longer run's cap (exactly: the restored buffer never
+wrapped), up to buffer_size.
+
+One process writes a run directory at a time: it holds an exclusive lock (flock) on the directory while
+it runs, and a second `--out` or `--resume` of the same directory is refused (exit 2) before it writes.
+
+Exit status (each with one line on stderr, no traceback):
+  0    done;
+  1    non-finite loss or parameters: stopped without saving that state, the last good checkpoint kept;
+  2    bad flag or config, --out not empty, a checkpoint refused (corrupt, another run's) or the run
+       directory in use by another process; nothing was written;
+  3    an output or checkpoint could not be written (disk full, permissions, I/O error): the line names
+       the file, what was being written, about how much space it needs and how much is free; a partial
+       checkpoint is removed, the last complete one and metrics.csv/config.json are kept, so
+       `--resume DIR` continues from that checkpoint once there is space;
+  130 / 143  stopped by SIGINT / SIGTERM after saving a checkpoint.
 """
 
 from __future__ import annotations
@@ -15,6 +34,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import fcntl
 import math
 import os
 import signal
@@ -33,6 +53,7 @@ from cpig_jax.algos import registry
 from cpig_jax.checkpoint import CheckpointError
 from cpig_jax.cli_config import RunSpec
 from cpig_jax.config import ConfigError, make_hparams
+from cpig_jax.outputs import WriteError
 from cpig_jax.progress import Progress
 from cpig_jax.sharding import check_runs_divisible, run_mesh, shard_runs, sharded_trainer
 from cpig_jax.tensorboard import TensorBoardLog
@@ -49,6 +70,10 @@ class UsageError(Exception):
     """A user error that is not about one config field (out dir, resume, memory); exit status 2."""
 
 
+class NonFinite(Exception):
+    """A loss, metric or parameter became NaN or infinite; exit status 1 (the state is not saved)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command line (long only because it declares every flag with its help text, one call each)."""
     p = cli_config.OneLineParser(
@@ -58,7 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=(
             "Outputs (in --out): config.json, metrics.csv (one row per eval point per run), summary.json, "
             "curve.png, checkpoints/ (with --tensorboard also tensorboard/<run>/). Exit status: 0 done; "
-            "1 non-finite loss or parameters (last good checkpoint kept); 2 bad flag, config or checkpoint; "
+            "1 non-finite loss or parameters (last good checkpoint kept); 2 bad flag, config or checkpoint, "
+            "or the run directory in use by another process; 3 an output or checkpoint could not be written "
+            "(disk full, permissions: the line says what, how much it needs and how much is free; the "
+            "partial checkpoint is removed, --resume continues from the last complete one); "
             "130/143 stopped by SIGINT/SIGTERM after a checkpoint."
         ),
         allow_abbrev=False,
@@ -74,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="N",
         help="env steps per seed (config total_steps); rounded up to a "
-        "multiple of --eval-every. With --resume: continue (or extend) the run to N steps",
+        "multiple of --eval-every. With --resume: continue (or extend) the run to N steps; the replay "
+        "buffer, capped at what the run adds (at most buffer_size), grows with it",
     )
     a("--n-envs", type=int, metavar="N", help="parallel training envs per seed (must divide --eval-every)")
     a("--eval-every", type=int, metavar="N", help="env steps between evaluations; one jitted chunk each")
@@ -230,6 +259,43 @@ def _read_json(path: Path, flag: str) -> dict[str, Any]:
     return data
 
 
+def lock_run_dir(out: Path) -> int:
+    """An exclusive lock on the run directory for this process's lifetime (the returned fd holds it).
+
+    UsageError when another process holds it. Where the filesystem has no flock (some network ones) the
+    run goes on unlocked."""
+    try:
+        fd = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError as err:
+        raise UsageError(f"{out}: cannot open the run directory ({outputs.os_reason(err)})") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise UsageError(
+            f"{out}: another cpig_jax.run process is writing this run directory; wait for it to finish "
+            "(or stop it) before resuming it, or pick another --out"
+        ) from None
+    except OSError:
+        pass
+    return fd
+
+
+def make_out_dir(out: Path) -> int:
+    """Create --out and lock it; refuse (UsageError) where another run got there first."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise outputs.write_error(out, "the run directory", err, None) from None
+    fd = lock_run_dir(out)
+    if any(out.iterdir()):  # another run wrote it between plan_fresh's check and the lock
+        os.close(fd)
+        raise UsageError(
+            f"--out {out}: exists and is not empty; continue it with --resume {out} or pick another --out"
+        )
+    return fd
+
+
 def memory_budget(device: jax.Device) -> tuple[int | None, str]:
     """Bytes the replay buffers may take on `device`, and how that was decided."""
     stats = device.memory_stats() if hasattr(device, "memory_stats") else None
@@ -335,8 +401,10 @@ def identity_of(spec: RunSpec) -> dict[str, Any]:
 def prepare(plan: Plan) -> tuple[Any, Any, Any, dict]:
     """Build the trainer and check the replay buffers fit: before anything is compiled or written."""
     cfg, runs = plan.spec.config, plan.spec.runs
+    env = envs.make(cfg.env, cfg.reward, **cfg.env_kwargs)
+    built = cfg if cfg.on_policy else cfg.replace(buffer_size=cfg.replay_buffer_size(env.episode_length))
     try:
-        trainer = make_trainer(cfg, envs.make(cfg.env, cfg.reward, **cfg.env_kwargs))
+        trainer = make_trainer(built, env)
     except ValueError as err:  # e.g. an algorithm not implemented yet
         raise UsageError(f"algo={cfg.algo!r}: {err}") from None
     mesh = device_mesh(plan, len(runs))
@@ -346,14 +414,14 @@ def prepare(plan: Plan) -> tuple[Any, Any, Any, dict]:
     per_run, (budget, how) = trainer.buffer_bytes_per_seed, memory_budget(device)
     runs_here = len(runs) // plan.devices  # each device holds an equal share of the runs
     need = per_run * runs_here
-    sizes = f"{runs_here} runs x {outputs.human_bytes(per_run)} = {outputs.human_bytes(need)}"
+    sizes = f"{_count(runs_here, 'run')} x {outputs.human_bytes(per_run)} = {outputs.human_bytes(need)}"
     buffers = f"replay buffers: {sizes}" if per_run else "no replay buffer (on-policy)"
     where = describe_device(device) if mesh is None else f"each of {plan.devices} {device.platform} devices"
-    print(f"{buffers} on {where}", flush=True)
+    print(f"{buffers} on {where}{buffer_cap_text(cfg, built)}", flush=True)
     if budget is not None and need > budget:
         raise UsageError(
             f"buffer_size={cfg.buffer_size}: the replay buffers need {outputs.human_bytes(need)} for "
-            f"{runs_here} runs per device, more than {how}; lower buffer_size, --seeds or the sweep"
+            f"{runs_here} runs per device, more than {how}; lower buffer_size, --steps, --seeds or the sweep"
             + ("" if mesh is None else f", or split them over more than {plan.devices} --devices")
         )
     keys = seed_keys([seed for _, seed in runs])
@@ -361,6 +429,21 @@ def prepare(plan: Plan) -> tuple[Any, Any, Any, dict]:
     template = jax.eval_shape(trainer.init_batch, keys, hparams)
     described = ", ".join(map(describe_device, [device] if mesh is None else mesh.devices.flat))
     return trainer, keys, hparams, {"template": template, "device": described}
+
+
+def buffer_cap_text(cfg: Any, built: Any) -> str:
+    """What the start line adds when the replay buffer is cut to the run's length (Config.replay_capacity)."""
+    if cfg.on_policy or built.buffer_size >= cfg.buffer_size // cfg.n_envs * cfg.n_envs:
+        return ""
+    steps = cfg.n_chunks * cfg.eval_every
+    return (
+        f"; buffer capped at {built.buffer_size:,} transitions per seed, as the run adds {steps:,} "
+        f"(buffer_size={cfg.buffer_size}; a larger --steps on --resume grows it)"
+    )
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
 def device_mesh(plan: Plan, n_runs: int) -> Any:
@@ -376,7 +459,7 @@ def device_mesh(plan: Plan, n_runs: int) -> Any:
 
 
 def start_fresh(plan: Plan, trainer: Any, keys: Any, hparams: Any, device: str, argv: list[str]) -> dict:
-    plan.out.mkdir(parents=True, exist_ok=True)
+    """config.json in the (created, locked) run directory, and the initial state."""
     outputs.write_json(
         plan.out / "config.json",
         {
@@ -393,12 +476,19 @@ def start_fresh(plan: Plan, trainer: Any, keys: Any, hparams: Any, device: str, 
 
 
 def start_resumed(plan: Plan, template: Any, argv: list[str]) -> dict:
-    """Restore the latest checkpoint and the metrics rows up to it; refuse (nothing written) on a mismatch."""
+    """Restore the latest checkpoint and the metrics rows up to it; refuse (nothing written) on a mismatch.
+
+    A replay buffer capped at the checkpointed run's length (Config.replay_capacity) comes back resized to
+    this run's, exactly (checkpoint.restore)."""
     cfg, n_runs = plan.spec.config, len(plan.spec.runs)
     ckpt = checkpoint.latest(plan.out / "checkpoints")
     if ckpt is None:
         raise UsageError(f"--resume {plan.out}: no complete checkpoint in {plan.out / 'checkpoints'}")
     state, meta = checkpoint.restore(ckpt, template, identity_of(plan.spec))
+    grown = ""
+    if meta.get("buffer_resized"):
+        stored, capacity = meta["buffer_resized"]
+        grown = f"; replay buffer {stored * cfg.n_envs:,} -> {capacity * cfg.n_envs:,} transitions per seed"
     step = meta["step"]
     if step % cfg.eval_every:
         raise CheckpointError(f"{ckpt}: step {step} is not a whole number of chunks of {cfg.eval_every}")
@@ -427,7 +517,7 @@ def start_resumed(plan: Plan, template: Any, argv: list[str]) -> dict:
         }
     )
     outputs.write_json(plan.out / "config.json", saved)
-    print(f"resuming {plan.out} from {ckpt.name} (env step {step} of {cfg.total_steps})", flush=True)
+    print(f"resuming {plan.out} from {ckpt.name} (env step {step} of {cfg.total_steps}){grown}", flush=True)
     return {
         "state": state,
         "chunk": chunk,
@@ -461,12 +551,16 @@ class ChunkLog:
             outputs.MetricsCSV(plan.out / "metrics.csv", start["header"]) if start["header"] else None
         )
         self.progress = Progress(plan.spec.config.n_chunks * plan.spec.config.eval_every)
+        self.closed = False
         self.tensorboard = None
         if plan.tensorboard:  # events after the checkpoint resumed from are purged (written again)
             purge = start["chunk"] * plan.spec.config.eval_every + 1 if plan.resume else None
             self.tensorboard = TensorBoardLog(plan.out, plan.spec.runs, purge_step=purge)
 
     def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
         self.progress.close()
         if self.tensorboard is not None:
             self.tensorboard.close()
@@ -481,7 +575,12 @@ class ChunkLog:
             self.writer = outputs.MetricsCSV(self.plan.out / "metrics.csv", header)
         self.writer.append(new_rows)
         if self.tensorboard is not None:
-            self.tensorboard.write(new_rows)
+            try:
+                self.tensorboard.write(new_rows)
+            except OSError as err:
+                raise outputs.write_error(
+                    self.plan.out / "tensorboard", "TensorBoard events", err, None
+                ) from None
         self.rows += new_rows
         step = int(metrics["env_steps"][0])
         compiled = chunk in (self.first_chunk, cfg.warmup_chunks)  # the first warm-up / learning chunk here
@@ -491,42 +590,67 @@ class ChunkLog:
 
 
 def train(plan: Plan, trainer: Any, start: dict, stop: StopSignals) -> int:
-    """The chunk loop; returns the exit status."""
-    spec, cfg, ckpt_dir = plan.spec, plan.spec.config, plan.out / "checkpoints"
-    every_chunks = max(1, math.ceil(plan.checkpoint_every / cfg.eval_every))
+    """The chunk loop; returns the exit status (a failed write raises WriteError, saying what is kept)."""
+    ckpt_dir = plan.out / "checkpoints"
     # Restored arrays are committed to a device and a fresh state is not; committing both the same way
     # gives a resumed run the very program (and persistent-cache entry) that the uninterrupted one ran.
     if plan.devices == 1:
         state = jax.device_put(start["state"], jax.devices()[0])
     else:
         state = shard_runs(start["state"], run_mesh(plan.devices))
-    log, identity, last_ckpt = ChunkLog(plan, start), identity_of(spec), checkpoint.latest(ckpt_dir)
-    for chunk in range(start["chunk"], cfg.n_chunks):
+    log, saved = ChunkLog(plan, start), {"last": checkpoint.latest(ckpt_dir)}
+    try:
+        status = _chunks(plan, trainer, state, start["chunk"], log, stop, saved)
+        log.close()
+        finish(plan, log.rows)
+    except WriteError as err:
+        last = saved["last"]
+        if last is None:
+            kept = "no checkpoint was saved yet: start the run again once there is space"
+        else:
+            kept = (
+                f"kept: config.json, metrics.csv and the last complete checkpoint {last}; once there is "
+                f"space, continue with: python -m cpig_jax.run --resume {plan.out}"
+            )
+        raise WriteError(f"{err}; {kept}") from None
+    finally:
+        log.close()  # the progress bar's line ends before any message
+    if status is None:
+        return 0
+    resume = f"python -m cpig_jax.run --resume {plan.out}"
+    print(f"stopped at env step {status[1]}; checkpoint {saved['last']}; continue with: {resume}", flush=True)
+    return status[0]
+
+
+def _chunks(
+    plan: Plan, trainer: Any, state: Any, first: int, log: ChunkLog, stop: StopSignals, saved: dict
+) -> tuple[int, int] | None:
+    """Train chunks `first`.. and checkpoint them (`saved["last"]`: the latest complete checkpoint).
+
+    None when all are done; (exit status, env step) when stopped by a signal. A non-finite value raises
+    NonFinite."""
+    spec, cfg, ckpt_dir = plan.spec, plan.spec.config, plan.out / "checkpoints"
+    every_chunks = max(1, math.ceil(plan.checkpoint_every / cfg.eval_every))
+    identity = identity_of(spec)
+    for chunk in range(first, cfg.n_chunks):
         state, metrics = trainer.train_chunk_batch(state, chunk >= cfg.warmup_chunks)
         metrics = jax.device_get(metrics)
         step, wall = log.record(chunk, metrics)
         bad = first_non_finite(metrics, np.asarray(_params_finite(state.learner)))
         if bad:
-            log.close()
             name, run, value = bad
-            kept = f"last good checkpoint: {last_ckpt}" if last_ckpt else "no checkpoint was saved yet"
-            sys.stderr.write(
+            last = saved["last"]
+            kept = f"last good checkpoint: {last}" if last else "no checkpoint was saved yet"
+            raise NonFinite(
                 f"non-finite {name} ({value}) in run {run_label(*spec.runs[run])} at env step {step}; "
-                f"stopped without saving this state; {kept}\n"
+                f"stopped without saving this state; {kept}"
             )
-            return 1
         if chunk == cfg.n_chunks - 1 or (chunk + 1) % every_chunks == 0 or stop.signum:
             extra = {"wall_time": wall, "chunk": chunk + 1}
-            last_ckpt = checkpoint.save(ckpt_dir, step, state, identity, extra)
+            saved["last"] = checkpoint.save(ckpt_dir, step, state, identity, extra)
         if stop.signum:
-            log.close()
-            finish(plan, log.rows)
-            resume = f"python -m cpig_jax.run --resume {plan.out}"
-            print(f"stopped at env step {step}; checkpoint {last_ckpt}; continue with: {resume}", flush=True)
-            return 128 + stop.signum
-    log.close()
-    finish(plan, log.rows)
-    return 0
+            return 128 + stop.signum, step
+    return None
 
 
 def finish(plan: Plan, rows: list[dict[str, Any]]) -> None:
@@ -540,7 +664,7 @@ def finish(plan: Plan, rows: list[dict[str, Any]]) -> None:
     outputs.plot_curve(rows, spec.sweep_keys, plan.out / "curve.png", title)
     for entry in summary["points"]:
         point = outputs.point_label(spec.sweep_keys, tuple(entry[k] for k in spec.sweep_keys))
-        label = ", ".join(filter(None, [point, f"{len(entry['seeds'])} seeds"]))
+        label = ", ".join(filter(None, [point, _count(len(entry["seeds"]), "seed")]))
         print(
             f"eval return at step {entry['final_step']} ({label}): "
             f"{entry['final_eval_return_mean']} +- {entry['final_eval_return_std']}"
@@ -551,13 +675,17 @@ def finish(plan: Plan, rows: list[dict[str, Any]]) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
+    lock = None
     try:
         plan = plan_resume(args) if args.resume else plan_fresh(args, datetime.datetime.now())
+        if plan.resume:
+            lock = lock_run_dir(plan.out)
         trainer, keys, hparams, info = prepare(plan)
         with StopSignals() as stop:
             if plan.resume:
                 start = start_resumed(plan, info["template"], argv)
             else:
+                lock = make_out_dir(plan.out)
                 start = start_fresh(plan, trainer, keys, hparams, info["device"], argv)
             done_steps = start["chunk"] * plan.spec.config.eval_every
             if start["chunk"] >= plan.spec.config.n_chunks:
@@ -566,11 +694,23 @@ def main(argv: list[str] | None = None) -> int:
                 return 0
             return train(plan, trainer, start, stop)
     except (ConfigError, UsageError, CheckpointError) as err:
-        sys.stderr.write(f"cpig_jax.run: error: {' '.join(str(err).split())}\n")  # always one line
-        return 2
+        return _fail(err, 2)
+    except NonFinite as err:
+        sys.stderr.write(f"{' '.join(str(err).split())}\n")
+        return 1
+    except WriteError as err:
+        return _fail(err, 3)
     except KeyboardInterrupt:
         sys.stderr.write("cpig_jax.run: aborted; the last complete checkpoint (if any) is unchanged\n")
         return 130
+    finally:
+        if lock is not None:
+            os.close(lock)
+
+
+def _fail(err: Exception, status: int) -> int:
+    sys.stderr.write(f"cpig_jax.run: error: {' '.join(str(err).split())}\n")  # always one line
+    return status
 
 
 if __name__ == "__main__":

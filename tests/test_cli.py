@@ -6,9 +6,12 @@ The pure pieces (coercion, precedence, columns, summaries, progress text) are un
 """
 
 import csv
+import datetime
+import fcntl
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -21,7 +24,7 @@ import pytest
 
 from cpig_jax import checkpoint, cli_config, outputs, progress
 from cpig_jax.config import ConfigError
-from cpig_jax.run import StopSignals, first_non_finite, main
+from cpig_jax.run import StopSignals, build_parser, first_non_finite, main, plan_fresh, prepare
 from tests.tiny_cli import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,6 +109,7 @@ def test_tiny_run_writes_every_output(reference):
     assert all(np.isfinite(float(r["eval_return"])) for r in rows)
     config = json.loads((reference / "config.json").read_text())
     assert config["config"]["total_steps"] == 400 and config["config"]["actor_hidden"] == 16
+    assert config["config"]["buffer_size"] == 2000  # as given; the run's buffer is capped at 402 (below)
     assert config["seeds"] == [0, 1, 2, 3] and config["sweep"] == {}
     assert {"jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "mujoco", "python"} <= config[
         "versions"
@@ -118,6 +122,9 @@ def test_tiny_run_writes_every_output(reference):
     assert (reference / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Only the latest checkpoint is kept once it is complete.
     assert [p.name for p in (reference / "checkpoints").iterdir()] == ["step_400"]
+    # 400 steps of 2 envs: 200 slots per env and a spare, not buffer_size // n_envs = 1000.
+    arrays = checkpoint.read_arrays(reference / "checkpoints" / "step_400")
+    assert arrays[".buffer.reward"].shape == (4, 201, 2)
 
 
 @pytest.mark.slow
@@ -145,8 +152,10 @@ def test_interrupted_and_resumed_equals_uninterrupted(reference, tmp_path, cache
     out = tmp_path / "halves"
     ok([*FOUR_SEEDS, "--steps", 200, "--checkpoint-every", 100, "--out", out], cache_dir)
     assert checkpoint.latest(out / "checkpoints").name == "step_200"
+    assert checkpoint.read_arrays(out / "checkpoints" / "step_200")[".buffer.reward"].shape == (4, 101, 2)
     stdout = ok(["--resume", out, "--steps", 400], cache_dir)
     assert "resuming" in stdout and "step 200" in stdout
+    assert "replay buffer 202 -> 402 transitions per seed" in stdout  # capped at 200 steps, grown to 400
     rows, reference_rows = csv_rows(out / "metrics.csv"), csv_rows(reference / "metrics.csv")
     assert without_wall_time(rows) == without_wall_time(reference_rows)
     resumed = checkpoint.read_arrays(out / "checkpoints" / "step_400")
@@ -253,7 +262,10 @@ def test_bad_values_exit_2_with_one_line(tmp_path, cache_dir, args, words):
         (["--env", "navigation", "--sweep", "gamma=0.9,1.5"], ["gamma", "1.5", "(0, 1)"]),
         (["--env", "navigation", "--seeds", "two"], ["--seeds", "two"]),
         (["--env", "navigation", "--set", "critic_hidden=16,a"], ["critic_hidden", "integer"]),
-        (["--env", "navigation", "--set", "buffer_size=10000000000000"], ["buffer_size", "RAM"]),
+        (
+            ["--env", "navigation", "--steps", "10000000000000", "--set", "buffer_size=10000000000000"],
+            ["buffer_size", "RAM", "--steps"],
+        ),
         (["--env", "navigation", "--steps", "100", "--set", "total_steps=100"], ["total_steps", "--steps"]),
         (["--resume", "."], ["config.json"]),
     ],
@@ -285,6 +297,143 @@ def test_help_documents_every_flag(capsys):
     )
     for flag in (flags + "--set --sweep --resume --checkpoint-every").split():
         assert f"  {flag} " in out
+
+
+def in_ci() -> bool:
+    return os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+
+def mount_tmpfs(where: Path, size: str, remount: bool = False) -> str | None:
+    """Mount (or resize) a tmpfs of `size` at `where`; None when done, else why it cannot be."""
+    if os.geteuid() != 0:
+        return "mounting a small tmpfs needs root"
+    if shutil.which("mount") is None:
+        return "no mount command"
+    options = f"remount,size={size}" if remount else f"size={size}"
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)], capture_output=True)
+    return None if proc.returncode == 0 else f"mount -t tmpfs failed: {proc.stderr.decode().strip()}"
+
+
+@pytest.fixture
+def small_fs(tmp_path):
+    """A tmpfs of its own (64 MiB until a test shrinks it), unmounted afterwards. Without root or mount it
+    is skipped, naming why; under CI=true as root it fails instead (CI can mount one)."""
+    where = tmp_path / "small_fs"
+    where.mkdir()
+    why = mount_tmpfs(where, "64m")
+    if why:
+        if in_ci() and os.geteuid() == 0:
+            pytest.fail(f"CI runs as root, so a tmpfs must be mountable: {why}")
+        pytest.skip(why)
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+def error_lines(err: str) -> list[str]:
+    """stderr without the progress bar's lines."""
+    return [line for line in err.strip().splitlines() if line.strip() and not line.startswith("[")]
+
+
+@pytest.mark.slow
+def test_full_disk_while_checkpointing_exits_3_with_one_line_and_resume_continues(
+    reference, small_fs, cache_dir
+):
+    """A real full filesystem (a small tmpfs): the checkpoint at step 300 cannot be written. One line says
+    what, where, how much it needs and how much is free (exit 3); its partial directory is removed;
+    config.json, metrics.csv and step_200 stay; with space again, --resume ends where an uninterrupted
+    run does (bit-exact, the buffer grown from 200 steps' cap to 400's on the way)."""
+    out = small_fs / "run"
+    ok([*FOUR_SEEDS, "--steps", 200, "--checkpoint-every", 100, "--out", out], cache_dir)
+    used = shutil.disk_usage(small_fs).used
+    assert mount_tmpfs(small_fs, f"{(used + 96 * 1024) // 1024}k", remount=True) is None  # ~96 KiB free
+    rc, _, err = run_cli(["--resume", out, "--steps", 400], cache_dir)
+    assert rc == 3, err[-3000:]
+    assert "Traceback" not in err and "ERROR" not in err, err[-3000:]
+    lines = error_lines(err)
+    assert len(lines) == 1, lines
+    line = lines[0]
+    for words in (
+        "cannot write the checkpoint at env step 300",
+        str(out / "checkpoints" / "step_300"),
+        "No space left on device",
+        "needs about",
+        "free there",
+        "the partial checkpoint was removed",
+        str(out / "checkpoints" / "step_200"),
+        f"--resume {out}",
+    ):
+        assert words in line, (words, line)
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step_200"]  # no *-tmp left
+    assert {"config.json", "metrics.csv"} <= {p.name for p in out.iterdir()}
+    assert max(int(r["step"]) for r in csv_rows(out / "metrics.csv")) == 300  # recorded before the save
+    assert mount_tmpfs(small_fs, "64m", remount=True) is None  # space freed
+    stdout = ok(["--resume", out], cache_dir)
+    assert "from step_200" in stdout
+    assert without_wall_time(csv_rows(out / "metrics.csv")) == without_wall_time(
+        csv_rows(reference / "metrics.csv")
+    )
+    resumed = checkpoint.read_arrays(out / "checkpoints" / "step_400")
+    for name, array in checkpoint.read_arrays(reference / "checkpoints" / "step_400").items():
+        np.testing.assert_array_equal(resumed[name], array, err_msg=name)
+
+
+def test_a_metrics_append_that_fails_leaves_no_half_row(small_fs):
+    header = outputs.columns((), ["eval_return", "eval_return_std", "env_steps"])
+    metrics = {"env_steps": np.full(1, 100), "eval_return": np.float32([1.5]), "eval_return_std": np.ones(1)}
+    writer = outputs.MetricsCSV(small_fs / "metrics.csv", header)
+    writer.append(outputs.chunk_rows(metrics, [({}, 0)], wall_time=0.5))
+    before = (small_fs / "metrics.csv").read_bytes()
+    assert mount_tmpfs(small_fs, "1m", remount=True) is None
+    with open(small_fs / "filler", "wb", buffering=0) as f:  # fill the filesystem to the last byte
+        try:
+            while True:
+                f.write(b"x" * 4096)
+        except OSError:
+            pass
+    rows = outputs.chunk_rows({**metrics, "env_steps": np.full(1, 200)}, [({}, 0)], wall_time=0.5) * 2000
+    with pytest.raises(outputs.WriteError, match=r"metrics.csv \(the rows of env step 200\).*No space left"):
+        writer.append(rows)
+    assert (small_fs / "metrics.csv").read_bytes() == before
+    with pytest.raises(outputs.WriteError, match=r"cannot write summary.json to .*free there"):
+        outputs.write_json(small_fs / "summary.json", {"x": "y" * 100_000})
+    assert sorted(p.name for p in small_fs.iterdir()) == ["filler", "metrics.csv"]  # no temporary left
+
+
+def test_a_second_writer_of_a_run_directory_is_refused(reference, tmp_path, capsys):
+    out = tmp_path / "busy"
+    shutil.copytree(reference, out)
+    before = snapshot(out)
+    fd = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as the run writing it holds it
+    try:
+        rc, _, err = run_main(["--resume", out, "--steps", 500], capsys)
+        assert rc == 2 and len(err.strip().splitlines()) == 1, err
+        assert "another cpig_jax.run process is writing" in err and str(out) in err
+        empty = tmp_path / "empty"
+        empty.mkdir()
+        other = os.open(empty, os.O_RDONLY | os.O_DIRECTORY)
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        rc, _, err = run_main([*TINY, "--steps", 100, "--out", empty], capsys)
+        os.close(other)
+        assert rc == 2 and "another cpig_jax.run process is writing" in err.strip().splitlines()[-1]
+        assert not any(empty.iterdir())
+    finally:
+        os.close(fd)
+    assert snapshot(out) == before
+
+
+def test_start_line_states_the_buffer_cap(tmp_path, capsys):
+    args = build_parser().parse_args(["--env", "navigation", "--steps", "2000", "--out", str(tmp_path / "r")])
+    plan = plan_fresh(args, datetime.datetime.now())
+    trainer, *_ = prepare(plan)
+    out = capsys.readouterr().out
+    assert re.search(r"replay buffers: 1 run x \d+\.\d KiB = ", out), out
+    assert "buffer capped at 2,010 transitions per seed, as the run adds 2,000 (buffer_size=1000000" in out
+    assert trainer.buffer_bytes_per_seed < 1 << 20  # not the 1M-transition default's 292 MiB
+    assert plan.spec.config.buffer_size == 1_000_000  # what config.json records
+    assert not (tmp_path / "r").exists()
 
 
 # --- pure pieces ---
