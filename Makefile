@@ -34,10 +34,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -e ".[dev]"
 	touch $(STAMP)
 
-# A short default run (about 2 minutes on 2 CPU cores): CPIG on dense Navigation, 2 seeds, small networks.
-RUN_ARGS ?= --env navigation --steps 20000 --seeds 2 --set warmup_steps=5000 --set updates_per_step=2 \
-	--set batch_size=128 --set buffer_size=100000 --set actor_hidden=64 --set critic_hidden=64,64 \
-	--set code_dim=16 --set encoder_hidden=64 --set decoder_hidden=64,64
+# A short default run that shows a learning curve: CPIG on dense Navigation, 2 seeds side by side, small
+# networks, 16 envs x 8 updates per iteration, 40-episode evaluations every 1600 env steps (2 warm-up
+# chunks, then 8 learning ones); eval return -23.7 +- 0.6 -> -20.2 +- 0.1. On 2 CPU cores 1.5-2.3 of its
+# minutes are XLA compiling the learning chunk; the whole run took 5.5-6 min while two other jobs shared
+# the cores (about 3.5 min estimated alone; README: measured times).
+RUN_ARGS ?= --env navigation --steps 16000 --seeds 2 --n-envs 16 --eval-every 1600 --eval-episodes 40 \
+	--set warmup_steps=3200 --set updates_per_step=8 --set batch_size=128 --set gamma=0.95 \
+	--set actor_lr=1e-3 --set critic_lr=1e-3 --set actor_hidden=64 --set critic_hidden=64,64 \
+	--set code_dim=16 --set encoder_hidden=32 --set decoder_hidden=64 --set eval_candidates=10
 
 run: $(STAMP)
 	JAX_PLATFORMS=$${JAX_PLATFORMS:-cpu} $(BIN)/python -m cpig_jax.run $(RUN_ARGS)
