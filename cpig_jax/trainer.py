@@ -25,6 +25,7 @@ from cpig_jax.algos import make_algorithm
 from cpig_jax.algos.base import Algorithm
 from cpig_jax.buffer import BufferState, make_replay_buffer
 from cpig_jax.config import Config, HParams, make_hparams
+from cpig_jax.policies import STD_STATES
 from cpig_jax.types import Trajectory, Transition
 from envs.core import MultiAgentEnv
 
@@ -48,6 +49,19 @@ class TrainState:
     hparams: HParams
 
 
+BEHAVIOUR_KEY = 0x5D  # folded into the chunk's key for `behaviour_metrics`
+BEHAVIOUR_STATES = STD_STATES  # buffer states `behaviour_metrics` is given once per chunk
+
+
+class TrainerParts(NamedTuple):
+    """The pieces a chunk is built from, for tools that look inside one (experiments/hlo_chunk.py)."""
+
+    algo: Algorithm
+    acting: Acting
+    buffer: Any  # ReplayBuffer, None for on-policy algorithms
+    iteration: Callable[[TrainState, bool], tuple[TrainState, dict]]
+
+
 class Trainer(NamedTuple):
     config: Config
     env: MultiAgentEnv
@@ -57,6 +71,7 @@ class Trainer(NamedTuple):
     init_batch: Callable
     train_chunk_batch: Callable
     buffer_bytes_per_seed: int
+    parts: TrainerParts
 
 
 def push_history(history: jax.Array, obs: jax.Array, done: jax.Array) -> jax.Array:
@@ -281,6 +296,13 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         out.update({f"eval_{k}": jnp.mean(v) for k, v in infos.items()})
         return out
 
+    def behaviour_metrics(state: TrainState) -> dict:
+        """The algorithm's behaviour-policy metrics on BEHAVIOUR_STATES freshly sampled buffer states, with
+        keys folded from the state's key (no key of training or evaluation changes)."""
+        sample_key, metric_key = jax.random.split(jax.random.fold_in(state.key, BEHAVIOUR_KEY))
+        batch = buffer.sample(state.buffer, sample_key, BEHAVIOUR_STATES, state.hparams.gamma)
+        return algo.behaviour_metrics(state.learner, batch, metric_key, state.hparams)
+
     def train_chunk(state: TrainState, learn: bool = True) -> tuple[TrainState, dict]:
         state, per_iter = jax.lax.scan(
             lambda s, _: iteration(s, learn), state, None, length=config.iters_per_chunk
@@ -296,6 +318,8 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
                 episodes > 0, jnp.sum(per_iter.pop(f"info_{k}_sum")) / denom, jnp.nan
             )
         metrics.update({k: jnp.mean(v) for k, v in per_iter.items()})
+        if learn and algo.behaviour_metrics is not None:
+            metrics.update(behaviour_metrics(state))
         key, eval_key = jax.random.split(state.key)
         metrics.update(evaluate(state, eval_key))
         metrics["env_steps"] = state.env_steps
@@ -312,6 +336,7 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         init_batch,
         train_chunk_batch,
         0 if buffer is None else buffer.bytes_per_seed,
+        TrainerParts(algo, acting, buffer, iteration),
     )
 
 

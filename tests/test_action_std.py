@@ -1,5 +1,6 @@
 """The behaviour-policy stochasticity metrics (`policies.action_std`): hand values of the helper, what CPIG,
-its variants and HASAC log with every update, and that the columns reach a training chunk's metrics."""
+its variants and HASAC log once per training chunk (`Algorithm.behaviour_metrics`), and that the columns
+reach a training chunk's metrics."""
 
 import math
 
@@ -112,14 +113,17 @@ def toy_batch(batch_size=64):
 
 
 def updates_metrics(algo, hp, batch, n=20):
-    """The metrics averaged over n updates from a fresh learner on one batch (as the trainer averages them
-    over a chunk's updates)."""
+    """The behaviour metrics after n updates from a fresh learner on one batch, averaged over n draws of the
+    hook (the trainer calls it once per chunk)."""
 
     @jax.jit
     def run(key):
         learner = algo.init(jax.random.key(0), hp)
-        _, m = jax.lax.scan(lambda lr, k: algo.update(lr, batch, k, hp), learner, jax.random.split(key, n))
-        return jax.tree.map(jnp.mean, m)
+        update_key, metric_key = jax.random.split(key)
+        step = lambda lr, k: (algo.update(lr, batch, k, hp)[0], None)
+        learner, _ = jax.lax.scan(step, learner, jax.random.split(update_key, n))
+        measure = lambda k: algo.behaviour_metrics(learner, batch, k, hp)
+        return jax.tree.map(jnp.mean, jax.vmap(measure)(jax.random.split(metric_key, n)))
 
     return run(jax.random.key(1))
 
@@ -140,7 +144,7 @@ def test_cpig_variants_log_both_stds(name):
     z, total = float(m["action_std_z"]), float(m["action_std_total"])
     if name == "cpig_wo_cp":  # deterministic MLP: z changes nothing; the total is the Gaussian noise alone
         assert z == 0.0
-        # total: 20 updates x STD_STATES = 8 states x 3 real action dims, K = 8 draws: the mean sample std is
+        # total: 20 draws x STD_STATES = 8 states x 3 real action dims, K = 8 draws: the mean sample std is
         # c4(8) sigma, +- 0.012 sigma (1 sd: sqrt(1 - c4^2) sigma / sqrt(480))
         assert STD_STATES * 20 * 3 == 480
         np.testing.assert_allclose(total, c4(STD_DRAWS) * sigma, rtol=0.06)

@@ -9,7 +9,7 @@ Off-policy algorithms (`rollout_length == 0`) get `update(learner, Batch, key, h
 `update_rollout(learner, Trajectory, key, hparams)` once per iteration on the `rollout_length` steps the
 trainer has just collected from every env with `act(..., explore=True)`; they have no replay buffer.
 
-Two optional hooks cost nothing when left None:
+Three optional hooks cost nothing when left None:
 - `episode_start(learner, obs [n_agents, obs_dim], global_state [state_dim], key, hparams) -> latent`
   (a pytree): called by the trainer for ONE env at every reset (the initial one and each auto-reset, in
   training and in evaluation). The latent is carried in the env's rollout state, passed to
@@ -17,6 +17,11 @@ Two optional hooks cost nothing when left None:
   (`Batch.latent`) and the rollout (`Trajectory.latent`).
 - `observe(learner, global_state [n_envs, state_dim], hparams) -> learner`: called once per training env
   step (warm-up included, not in evaluation) with the states the step reached (before any auto-reset).
+- `behaviour_metrics(learner, Batch, key, hparams) -> dict of scalars` (off-policy): called ONCE per
+  learning chunk, after its iterations, on a small batch freshly drawn from the replay buffer (its first
+  states are what it measures); metrics of how the behaviour policy acts (CPIG's and HASAC's action stds),
+  kept out of `update`, whose every op a GPU launches `updates_per_step` times per iteration. Its metric
+  names are in `metric_names` (warm-up chunks log zeros for them, like the update's).
 """
 
 from __future__ import annotations
@@ -48,3 +53,4 @@ class Algorithm(NamedTuple):
     # optional hooks (module docstring)
     episode_start: Callable[..., Any] | None = None
     observe: Callable[..., Any] | None = None
+    behaviour_metrics: Callable[..., dict[str, jax.Array]] | None = None

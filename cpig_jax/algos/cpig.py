@@ -9,8 +9,9 @@ The critic target is eq. 7 generalised to the n-step target of the HARL baseline
 default 1 = eq. 7 exactly): y = sum_{k<m} gamma^k r_{t+k} + gamma^m (1 - terminal) min_i Q_target_i(s_{t+m},
 u'_{t+m}), u' from the EMA policies at the observations m steps ahead with the intentions of those
 histories; m = n unless t's episode ends sooner (a time-limit truncation bootstraps), from the buffer's
-`nstep_*` fields as HATD3 and HASAC read them. Every update also logs how stochastic the behaviour policy
-is (`action_std_z`, `action_std_total`; `behaviour_std`).
+`nstep_*` fields as HATD3 and HASAC read them. Once per training chunk the trainer also logs how
+stochastic the behaviour policy is (`action_std_z`, `action_std_total`; the `behaviour_metrics` hook,
+`behaviour_std`).
 """
 
 from __future__ import annotations
@@ -62,7 +63,6 @@ METRICS = (
     "perplexity",
     "code_usage",
 ) + STD_METRICS
-STD_KEY = 0x5D  # folded into the update key for the stochasticity metrics: the learning keys are untouched
 
 
 @struct.dataclass
@@ -358,10 +358,11 @@ def make_cpig(
             learner, batch, reference_returns, psi, masks[0], actor_key, hp
         )
         learner, critic_metrics = update_critics(learner, batch, psi_next, masks[1], critic_key, hp)
-        std_metrics = behaviour_std(learner, batch, jax.random.fold_in(key, STD_KEY), hp)
-        return learner, {**metrics, **actor_metrics, **critic_metrics, **std_metrics}
+        return learner, {**metrics, **actor_metrics, **critic_metrics}
 
-    return Algorithm(name=name, init=init, act=act, update=update, metric_names=METRICS)
+    return Algorithm(
+        name=name, init=init, act=act, update=update, metric_names=METRICS, behaviour_metrics=behaviour_std
+    )
 
 
 def _check_schedules(config: Config) -> None:

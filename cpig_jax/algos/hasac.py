@@ -7,8 +7,9 @@ squashed-Gaussian policies are updated one after another in a fresh random order
 maximising min_j Q_j(s, a) - alpha_i log pi_i at the joint action where the agents updated before it already
 act with their new policies; each agent's temperature alpha_i is tuned towards the target entropy -|A_i|
 right after its policy step, and the critic's joint temperature alpha_c towards -sum_i |A_i| (HARL's two
-kinds of alpha); then the target critics move by polyak averaging. Every update also logs the std of the
-sampled actions (`action_std_z`, `action_std_total`; `sampled_action_std`), CPIG's stochasticity metrics.
+kinds of alpha); then the target critics move by polyak averaging. Once per training chunk the trainer
+logs the std of the sampled actions (`action_std_z`, `action_std_total`; the `behaviour_metrics` hook,
+`sampled_action_std`), CPIG's stochasticity metrics.
 Alpha starts at `hasac_alpha_init` = 1 (HARL's code starts log alpha at 0 when auto-tuning).
 Choices (README.md, Algorithms): no LayerNorm over the raw input features by default
 (`Config.feature_norm` adds one; HARL's off-policy PlainMLP nets have none), no gradient clipping, the last
@@ -37,7 +38,6 @@ from cpig_jax.policies import STD_DRAWS, STD_METRICS, STD_STATES, action_std
 from envs.core import MultiAgentEnv
 
 METRICS = ("critic_loss", "actor_loss", "q_mean", "entropy", "alpha", "critic_alpha") + STD_METRICS
-STD_KEY = 0x5D  # folded into the update key for the stochasticity metrics: the learning keys are untouched
 NO_CLIP = math.inf  # HARL's off-policy learners do not clip gradients
 OPTIMIZER = adam(NO_CLIP)  # every actor and critic of the learner (stateless, so built once here)
 LOG_2 = math.log(2.0)
@@ -230,7 +230,7 @@ def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
         return learner, {"actor_loss": jnp.mean(metrics["actor_loss"]), "q_mean": jnp.mean(metrics["q_mean"]),
                          "entropy": entropy}  # fmt: skip
 
-    def sampled_action_std(learner: HASACLearner, batch: Batch, key: jax.Array) -> dict:
+    def sampled_action_std(learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams) -> dict:
         """The std of the exploring actions (`policies.action_std`, as CPIG logs it): STD_DRAWS fresh
         squashed-Gaussian samples tanh(mean + std z) at each of the batch's first STD_STATES observations,
         averaged over states, agents and the agents' real action dims. HASAC explores with that sample
@@ -246,10 +246,12 @@ def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
         learner = learner.replace(critic_target=tree_ema(learner.critic_target, learner.critic, 1.0 - hp.tau))
         metrics.update(critic_loss=critic_loss, alpha=jnp.mean(jnp.exp(learner.log_alpha)),
                        critic_alpha=jnp.exp(learner.critic_log_alpha))  # fmt: skip
-        metrics.update(sampled_action_std(learner, batch, jax.random.fold_in(key, STD_KEY)))
         return learner, metrics
 
-    return Algorithm(name="hasac", init=init, act=act, update=update, metric_names=METRICS)
+    return Algorithm(
+        name="hasac", init=init, act=act, update=update, metric_names=METRICS,
+        behaviour_metrics=sampled_action_std,
+    )  # fmt: skip
 
 
 def _check_log_std(config: Config) -> None:
