@@ -66,6 +66,12 @@ PRESETS: dict[str, Preset] = {
         ),
         ("experiments/results/reproduce_cpu",),
     ),
+    "exploration-cpu": Preset(
+        "CPU-scale protocol: CPIG, HATD3, HASAC and CPIG's exploration options (n-step 5, exploration noise "
+        "0.3, both) on sparse Reacher4 and Navigation, 3 seeds, 100k steps, 5 cells side by side",
+        (reproduce_job("exploration", "exploration", "--scale", "cpu", "--parallel", "5"),),
+        ("experiments/results/reproduce_cpu",),
+    ),
     "table1-sparse-mpe": Preset(
         "paper-protocol Table I cells (2M steps, 5 seeds) on sparse Navigation and Reference, all seven "
         "methods side by side; cells that cannot finish stop with a checkpoint",

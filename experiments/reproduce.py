@@ -46,13 +46,16 @@ from experiments import reproduce_report as rr  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 RESULTS_MD = REPO / "RESULTS.md"
 TABLE1 = rr.TABLE1
-TABLES = ("table1", "ablation", "reacher")
 MPE_TASKS = ("navigation", "reference")
 SMALL_FILES = ("metrics.csv", "summary.json", "config.json", "curve.png", "log.txt", "cell.json")
 # Cells that are not one algo with its defaults: label -> (algo, extra run flags).
 VARIANTS = {
     "cpig_mask_sweep": ("cpig", ["--sweep", "mask_keep_prob=0.2,0.8"]),  # the paper's two readings (SPEC 1.4)
     "cpig_train_select": ("cpig", ["--set", "train_candidates=50"]),  # critic selection while exploring too
+    # the exploration table's options (reproduce_report.EXPLORATION_VARIANTS)
+    "cpig_nstep5": ("cpig", ["--set", "n_step=5"]),
+    "cpig_noise0.3": ("cpig", ["--set", "exploration_noise=0.3"]),
+    "cpig_nstep5_noise0.3": ("cpig", ["--set", "n_step=5", "--set", "exploration_noise=0.3"]),
 }
 DEFAULT_CELL_S = 60.0  # with --budget-s: a cell's expected time until one has finished (startup + compile)
 DEFAULT_GRACE_S = 60.0  # with --budget-s: running cells get SIGTERM this long before the budget ends
@@ -79,6 +82,9 @@ SMOKE_SET = {
 SMOKE_FLAGS = {"--eval-every": "100", "--n-envs": "2", "--eval-episodes": "2"}
 
 
+TABLES = ("table1", "ablation", "reacher", "exploration")
+
+
 @dataclasses.dataclass(frozen=True)
 class Scale:
     """A results set: a protocol (the paper's, or the CPU-scale fallback: small networks, the same
@@ -92,7 +98,7 @@ class Scale:
     # env options every MPE sparse cell runs with, over the env's defaults ({}: the calibrated defaults)
     mpe_sparse: dict = dataclasses.field(default_factory=dict)
     tasks: tuple[str, ...] | None = None  # the tasks this set holds (None: every Table I task)
-    tables: tuple[str, ...] = ("table1", "ablation", "reacher")  # the tables it holds cells of
+    tables: tuple[str, ...] = TABLES  # the tables it holds cells of
 
     def layout(self, table: str, out: Path, reward: str, return_scale: str, link_root: str = "") -> rr.Layout:
         options = {task: self.reward_options(task, reward) for task in MPE_TASKS}
@@ -171,12 +177,23 @@ SCALES = {
     "cpu": Scale("cpu", "cpu", REPO / "experiments/results/reproduce_cpu", seeds=3, label="CPU-scale"),
     # The cells made on the sparse MPE reward before its calibration, kept and labelled as such.
     "paper-r0.1": Scale(
-        "paper-r0.1", "paper", REPO / "experiments/results/reproduce_r0.1", seeds=5, label=OLD_LABEL,
-        mpe_sparse=OLD_MPE_SPARSE, tasks=MPE_TASKS, tables=("table1",),
+        "paper-r0.1",
+        "paper",
+        REPO / "experiments/results/reproduce_r0.1",
+        seeds=5,
+        label=OLD_LABEL,
+        mpe_sparse=OLD_MPE_SPARSE,
+        tasks=MPE_TASKS,
+        tables=("table1",),
     ),
     "cpu-r0.1": Scale(
-        "cpu-r0.1", "cpu", REPO / "experiments/results/reproduce_cpu_r0.1", seeds=3,
-        label=f"CPU-scale, {OLD_LABEL}", mpe_sparse=OLD_MPE_SPARSE, tasks=MPE_TASKS,
+        "cpu-r0.1",
+        "cpu",
+        REPO / "experiments/results/reproduce_cpu_r0.1",
+        seeds=3,
+        label=f"CPU-scale, {OLD_LABEL}",
+        mpe_sparse=OLD_MPE_SPARSE,
+        tasks=MPE_TASKS,
         tables=("table1", "ablation"),
     ),
 }
@@ -188,6 +205,14 @@ def cells(table: str, envs: list[str] | None, algos: list[str] | None) -> list[t
         env_list, algo_list = envs or list(TABLE1), algos or list(rr.TABLE1_ALGOS)
     elif table == "ablation":
         env_list, algo_list = envs or list(TABLE1), algos or list(rr.ABLATION_ALGOS)
+    elif table == "exploration":
+        env_list = envs or list(rr.EXPLORATION_VARIANTS)
+        for_task = lambda e: [*rr.EXPLORATION_BASELINES, *rr.EXPLORATION_VARIANTS.get(e, ())]
+        pairs = [(e, a) for e in env_list for a in (algos or for_task(e))]
+        unknown = sorted(set(env_list) - set(TABLE1))
+        if unknown:
+            raise SystemExit(f"unknown env(s) {', '.join(unknown)}; Table I envs: {', '.join(TABLE1)}")
+        return pairs
     elif table == "reacher":
         env_list, algo_list = envs or ["reacher4_2x1"], algos or list(rr.TABLE1_PAPER_ALGOS)
     else:

@@ -35,6 +35,14 @@ TABLE1_ALGOS = TABLE1_PAPER_ALGOS + ("mat", "cmaven", "cmae")  # the methods `re
 # The paper's claim (abstract / Table I text): CPIG's average over the six sparse tasks, 291.9, is about
 # 20% above the best baseline's (HASAC, 244.3). Checked against TABLE1 in `paper_average_check`.
 PAPER_AVERAGE_CLAIM = {"cpig": 291.9, "hasac": 244.3, "gap": 0.20}
+# CPIG with the options the exploration diagnosis motivates (docs/design_choices.md): HATD3's n-step TD
+# target on Reacher4 (5; on MPE HATD3's is 1, CPIG's default) and a larger Gaussian exploration noise.
+EXPLORATION_VARIANTS = {
+    "reacher4_2x1": ("cpig_nstep5", "cpig_noise0.3", "cpig_nstep5_noise0.3"),
+    "navigation": ("cpig_noise0.3",),
+}
+# run again in the exploration table's own cells, with the code that logs the stochasticity metrics
+EXPLORATION_BASELINES = ("cpig", "hatd3", "hasac")
 ABLATION_ALGOS = ("cpig", "cpig_wo_cp", "cpig_wo_ig", "cpig_wo_sr", "cpig_mask_sweep", "cpig_train_select")
 # SPEC section 5: CPIG covers 83% of the four targets during exploration vs 62% for HASAC.
 REACHER_COVERAGE = {"cpig": 0.83, "hasac": 0.62}
@@ -42,6 +50,7 @@ REACHER_COVERAGE = {"cpig": 0.83, "hasac": 0.62}
 # (envs.returns). A cell's config.json may set another n_agents for Navigation; it is read from there.
 MPE_AGENTS = {"navigation": 3, "reference": 2}
 TITLES = {
+    "exploration": "Exploration options for CPIG (sparse rewards): final evaluation return",
     "table1": "Table I (sparse rewards): final evaluation return",
     "ablation": "Ablation (sparse rewards): final evaluation return",
     "reacher": "Reacher4: coverage of the four targets during exploration",
@@ -266,10 +275,43 @@ def report(layout: Layout, cells: list[tuple[str, str]], write_figures: bool = T
     lines = [header.rstrip("\n"), "", note(layout.table), ""]
     lines += result_rows(layout, found)
     lines += ranking_rows(layout, found)
-    if layout.table != "reacher":
+    if layout.table in ("table1", "ablation"):
         lines += gap_rows(layout, found)
+    if layout.table == "exploration":
+        lines += exploration_rows(layout, cells)
     lines += figure_rows(layout, found, write_figures)
     return "\n".join(lines) + "\n"
+
+
+EXPLORATION_COLUMNS = ("train_coverage", "action_std_z", "action_std_total")
+
+
+def exploration_rows(layout: Layout, cells: list[tuple[str, str]]) -> list[str]:
+    """What the behaviour policy did: training-episode coverage (Reacher4) and its action stds, each a mean
+    +- std over seeds, at the first learning evaluation and the last."""
+    lines = ["", "| task | method | " + " | ".join(f"{c}: first -> last" for c in EXPLORATION_COLUMNS) + " |"]
+    lines.append("|---|---|" + "---|" * len(EXPLORATION_COLUMNS))
+    for task, algo in cells:
+        rows = read_cell(layout.cell_dir(task, algo))
+        if rows is None:
+            continue
+        texts = []
+        for column in EXPLORATION_COLUMNS:
+            if column not in rows[0]:
+                texts.append("-")
+                continue
+            steps, means, stds = curve(rows, column)
+            # the std metrics read 0 in warm-up chunks (no learning update)
+            live = [
+                i for i, m in enumerate(means) if np.isfinite(m) and (m > 0 or column == "train_coverage")
+            ]
+            if not live:
+                texts.append("-")
+                continue
+            first, last = live[0], live[-1]
+            texts.append(f"{fmt(means[first])} -> {fmt(means[last])} +- {fmt(stds[last])}")
+        lines.append(f"| {task} | {algo} | " + " | ".join(texts) + " |")
+    return lines
 
 
 def note(table: str) -> str:
@@ -332,6 +374,9 @@ def ranking_rows(layout: Layout, found: dict) -> list[str]:
     lines.append("|---|---|---|---|---|")
     for task, methods in found.items():
         ours = ranking(scores_of(methods))
+        if layout.table == "exploration":  # no paper numbers for the variants: our ordering only
+            lines.append(f"| {task} | {' > '.join(ours) or '-'} | - | - | - |")
+            continue
         if layout.table == "ablation":
             # SPEC 5 gives no ablation numbers; the paper's claim is only that CPIG beats every variant.
             best = "-" if not ours else ("yes" if ours[0] == "cpig" else f"no (ours: {ours[0]})")
