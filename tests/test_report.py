@@ -170,7 +170,9 @@ def test_report_page_in_headless_chromium_shows_title_and_curves(run_dirs, tmp_p
     dom = browser.run(out, "--dump-dom", f"--window-size={size[0]},{size[1]}", "--hide-scrollbars")
     title = re.search(r"<title>(.*?)</title>", dom).group(1)
     assert title == "cpig_jax report: 2 run directories, 3 series"
-    assert 'data-plots-decoded="4"' in dom and 'data-episodes-decoded="1"' in dom  # curves, 3 intention plots
+    figures = out.read_text().count('<img class="plot"')  # the curves and one per intention metric logged
+    assert figures == 1 + len(report.INTENTION_METRICS)  # the CPIG run logs every one
+    assert f'data-plots-decoded="{figures}"' in dom and 'data-episodes-decoded="1"' in dom
     boxes = {
         name: [int(v) for v in re.search(rf'id="{name}"[^>]*data-box="([\d,-]+)"', dom).group(1).split(",")]
         for name in ("title", "eval-curves")
