@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from cpig_jax import outputs
+from envs import returns
 
 INTENTION_METRICS = {
     "perplexity": "codebook perplexity (codes in effective use)",
@@ -118,12 +119,31 @@ def read_run(path: Path) -> RunDir:
     return RunDir(path, saved, rows, columns)
 
 
-def series_of(runs: list[RunDir]) -> list[Series]:
+def series_of(runs: list[RunDir], return_scale: str = "team_mean") -> list[Series]:
+    """Every sweep point of every run, its evaluation returns on `return_scale` (envs.returns)."""
     return [
-        Series(run, point, rows)
+        Series(run, point, scaled(rows, return_factor(run, return_scale)))
         for run in runs
         for point, rows in outputs.group_by_point(run.rows, run.sweep_keys).items()
     ]
+
+
+def return_factor(run: RunDir, return_scale: str) -> float:
+    """What the run's team-mean returns are multiplied by on `return_scale` (the env is built to read its
+    agent count, so only when a scale other than the team mean asks for it)."""
+    if return_scale == "team_mean":
+        return 1.0
+    import envs
+
+    config = run.config
+    env = envs.make(config["env"], config["reward"], **dict(config.get("env_options") or {}))
+    return returns.return_factor(config["env"], env.n_agents, return_scale)
+
+
+def scaled(rows: list[dict[str, Any]], factor: float) -> list[dict[str, Any]]:
+    if factor == 1.0:
+        return rows
+    return [{**r, **{k: r[k] * factor for k in ("eval_return", "eval_return_std") if k in r}} for r in rows]
 
 
 def seeds_text(n: int) -> str:
@@ -324,10 +344,13 @@ window.addEventListener("load", () => {
 </script>"""
 
 
-def build_report(run_dirs: list[Path], now: datetime.datetime | None = None) -> str:
-    """The report page (module docstring) for `run_dirs`."""
+def build_report(
+    run_dirs: list[Path], now: datetime.datetime | None = None, return_scale: str = "team_mean"
+) -> str:
+    """The report page (module docstring) for `run_dirs`, returns on `return_scale` (envs.returns)."""
     runs = [read_run(Path(p)) for p in run_dirs]
-    series = series_of(runs)
+    series = series_of(runs, returns.check_scale(return_scale))
+    scale_words = {"team_mean": "team mean", "agent_sum": "sum over agents", "paper": "the paper's scale"}
     title = (
         f"cpig_jax report: {len(runs)} run director{'y' if len(runs) == 1 else 'ies'}, {len(series)} series"
     )
@@ -337,10 +360,10 @@ def build_report(run_dirs: list[Path], now: datetime.datetime | None = None) -> 
         f'<p class="meta">generated {now:%Y-%m-%d %H:%M}; from '
         + ", ".join(html.escape(str(r.path)) for r in runs)
         + "</p>",
-        "<h2>Evaluation return</h2>",
+        f"<h2>Evaluation return ({scale_words[return_scale]})</h2>",
         f'<img class="plot" id="eval-curves" alt="eval return curves" '
         f'src="{plot_panels(env_groups(series), "eval_return", "eval return")[0]}">',
-        "<h2>Final and best returns (mean &plusmn; std over seeds)</h2>",
+        f"<h2>Final and best returns, {scale_words[return_scale]} (mean &plusmn; std over seeds)</h2>",
         returns_table(series),
         "<h2>Intention metrics</h2>",
     ]
@@ -371,9 +394,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
     parser.add_argument("--out", default="report.html", metavar="FILE", help="default report.html")
+    parser.add_argument(
+        "--return-scale",
+        default="team_mean",
+        choices=returns.RETURN_SCALES,
+        help="team_mean: the team reward as trained (metrics.csv); agent_sum: x n_agents; paper: HARL's, "
+        "the sum over agents on MPE, the shared reward on MaMuJoCo (envs/returns.py). Default team_mean",
+    )
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        page = build_report([Path(p) for p in args.run_dirs])
+        page = build_report([Path(p) for p in args.run_dirs], return_scale=args.return_scale)
     except ReportError as err:
         sys.stderr.write(f"cpig_jax.report: error: {' '.join(str(err).split())}\n")
         return 2

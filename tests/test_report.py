@@ -105,6 +105,19 @@ def test_returns_table_is_mean_and_std_over_seeds_per_sweep_point(run_dirs):
     assert rows["hatd3-b: hatd3"][2:] == ["3", "0, 1, 2", "300", f"-23{pm}{std}", f"-23{pm}{std}", "300"]
 
 
+def test_returns_on_the_sum_over_agents_and_the_papers_scale(run_dirs):
+    """Navigation has 3 agents: agent_sum and paper (HARL's MPE scale) multiply the team mean by 3."""
+    pm = " &plusmn; "
+    for scale in ("agent_sum", "paper"):
+        page = report.build_report(run_dirs, return_scale=scale)
+        rows = {r[0]: r for r in table_rows(page, "returns")}
+        assert rows["cpig-a: cpig alpha=0.1"][5:7] == [f"-36{pm}6", f"-27{pm}3"], scale
+    assert "Evaluation return (team mean)" in report.build_report(run_dirs)
+    assert "Evaluation return (the paper's scale)" in page
+    with pytest.raises(ValueError, match="return scale 'total': must be one of team_mean, agent_sum, paper"):
+        report.build_report(run_dirs, return_scale="total")
+
+
 def table_head(page: str, table_id: str) -> list[str]:
     table = re.search(rf'<table id="{table_id}">(.*?)</table>', page, re.S).group(1)
     return re.findall(r"<th>(.*?)</th>", table.split("<tbody>")[0])
