@@ -51,7 +51,7 @@ OUT = Path(__file__).resolve().parents[1] / "experiments" / "results" / "calibra
 GRID = tuple(round(0.05 * i, 2) for i in range(1, 11))  # 0.05 .. 0.50: the radii the rule may choose from
 RANDOM_FRACTION = 0.01  # rule (a): random play earns the success term in >= 1% of episodes
 FALLBACK_RADIUS = 0.1  # the rule's fallback: per-target credit at this radius
-# The paper's best Table I number per task (CPIG's; SPEC 5), on the paper's scale.
+# The paper's best Table I number per task (CPIG's; docs/reference.md §5), on the paper's scale.
 PAPER_BEST = {
     "navigation": 19.3,
     "reference": 18.1,

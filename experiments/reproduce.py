@@ -1,4 +1,5 @@
-"""Reproduce the paper's comparisons with one command each, resumably, and check them against SPEC section 5.
+"""Reproduce the paper's comparisons with one command each, resumably, and check them against the paper's
+numbers (docs/reference.md §5).
 
     python experiments/reproduce.py table1     # sparse rewards, CPIG vs HATD3 / HASAC / MAPPO / CMAE, 5 seeds
     python experiments/reproduce.py ablation   # CPIG vs -w/o-CP / -w/o-IG / -w/o-SR, mask-probability sweep
@@ -50,7 +51,7 @@ MPE_TASKS = ("navigation", "reference")
 SMALL_FILES = ("metrics.csv", "summary.json", "config.json", "curve.png", "log.txt", "cell.json")
 # Cells that are not one algo with its defaults: label -> (algo, extra run flags).
 VARIANTS = {
-    "cpig_mask_sweep": ("cpig", ["--sweep", "mask_keep_prob=0.2,0.8"]),  # the paper's two readings (SPEC 1.4)
+    "cpig_mask_sweep": ("cpig", ["--sweep", "mask_keep_prob=0.2,0.8"]),  # both readings of p = 0.2
     "cpig_train_select": ("cpig", ["--set", "train_candidates=50"]),  # critic selection while exploring too
     # the exploration table's options (reproduce_report.EXPLORATION_VARIANTS)
     "cpig_nstep5": ("cpig", ["--set", "n_step=5"]),
@@ -422,7 +423,7 @@ def write_cell_json(cell: Cell, scale: Scale, run: Running, rc: int, device: dic
         "device": f"{session['platform']} ({session['device_kind']})",
         "platform": session["platform"],
         "device_kind": session["device_kind"],
-        # the evaluation's action selection (SPEC 1.6), when this version of the config has it
+        # the evaluation's action selection (docs/reference.md §1.6), when this version of the config has it
         "eval_candidates": config.get("config", {}).get("eval_candidates"),
         "date": sessions[0]["date"],
         "wall_s": round(sum(s["wall_s"] for s in sessions), 1),

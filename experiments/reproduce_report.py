@@ -3,7 +3,7 @@
 Reads only `<out>/<table>/<task>-<reward>-<algo>/metrics.csv` (the source of truth of every cell) and the
 env options its config.json records, so
 `python experiments/reproduce.py <table> --report-only` rebuilds everything on a CPU from the committed
-results. Numbers to compare against are SPEC section 5's. The markdown is deterministic (no dates), so the
+results. Numbers to compare against: docs/reference.md §5. The markdown is deterministic (no dates), so the
 generated sections of the repository's RESULTS.md can be checked against a fresh rebuild in a test.
 """
 
@@ -20,7 +20,7 @@ import numpy as np
 from cpig_jax import outputs
 from envs import returns
 
-# SPEC section 5, Table I (sparse rewards, 5 seeds): task -> algo -> final return.
+# docs/reference.md §5, Table I (sparse rewards, 5 seeds): task -> algo -> final return.
 TABLE1 = {
     "navigation": {"cpig": 19.3, "hatd3": 8.9, "hasac": 10.4, "mappo": 4.2},
     "reference": {"cpig": 18.1, "hatd3": 10.4, "hasac": 10.2, "mappo": 3.3},
@@ -30,7 +30,7 @@ TABLE1 = {
     "halfcheetah_6x1": {"cpig": 704.3, "hatd3": 501.6, "hasac": 622.0, "mappo": 533.6},
 }
 TABLE1_PAPER_ALGOS = ("cpig", "hatd3", "hasac", "mappo")  # the methods whose paper numbers TABLE1 holds
-# SPEC 5 has no Table I numbers for MAT, CMAVEN or CMAE: their paper column reads "-".
+# docs/reference.md §5 has no Table I numbers for MAT, CMAVEN or CMAE: their paper column reads "-".
 TABLE1_ALGOS = TABLE1_PAPER_ALGOS + ("mat", "cmaven", "cmae")  # the methods `reproduce.py table1` runs
 # The paper's claim (abstract / Table I text): CPIG's average over the six sparse tasks, 291.9, is about
 # 20% above the best baseline's (HASAC, 244.3). Checked against TABLE1 in `paper_average_check`.
@@ -44,7 +44,7 @@ EXPLORATION_VARIANTS = {
 # run again in the exploration table's own cells, with the code that logs the stochasticity metrics
 EXPLORATION_BASELINES = ("cpig", "hatd3", "hasac")
 ABLATION_ALGOS = ("cpig", "cpig_wo_cp", "cpig_wo_ig", "cpig_wo_sr", "cpig_mask_sweep", "cpig_train_select")
-# SPEC section 5: CPIG covers 83% of the four targets during exploration vs 62% for HASAC.
+# docs/reference.md §5: CPIG covers 83% of the four targets during exploration vs 62% for HASAC.
 REACHER_COVERAGE = {"cpig": 0.83, "hasac": 0.62}
 # MPE team reward is the MEAN over agents here; the paper's (HARL's) scale sums it over these many agents
 # (envs.returns). A cell's config.json may set another n_agents for Navigation; it is read from there.
@@ -320,7 +320,7 @@ def note(table: str) -> str:
             "Coverage = fraction of the four targets touched in a training (exploration) episode, column "
             "`train_coverage` of metrics.csv, averaged over the episodes that ended in each evaluation "
             "period; the value shown is mean +- std over seeds at each cell's last evaluation. Paper: "
-            "CPIG 83%, HASAC 62% (SPEC 5)."
+            "CPIG 83%, HASAC 62% (docs/reference.md §5)."
         )
     return (
         "Final eval return = mean +- std over seeds of each seed's last evaluation (`eval_return` of "
@@ -378,7 +378,7 @@ def ranking_rows(layout: Layout, found: dict) -> list[str]:
             lines.append(f"| {task} | {' > '.join(ours) or '-'} | - | - | - |")
             continue
         if layout.table == "ablation":
-            # SPEC 5 gives no ablation numbers; the paper's claim is only that CPIG beats every variant.
+            # the paper gives no ablation numbers (reference §5); its claim: CPIG beats every variant
             best = "-" if not ours else ("yes" if ours[0] == "cpig" else f"no (ours: {ours[0]})")
             lines.append(f"| {task} | {' > '.join(ours) or '-'} | cpig first | {best} | - |")
             continue
@@ -429,7 +429,7 @@ def gap_rows(layout: Layout, found: dict) -> list[str]:
             f"| | | {pct(mean_of_gaps(paper_table))} |"
         )
     if layout.table == "table1":
-        # Over the methods with paper numbers (SPEC 5 has none for MAT), so both sides compare the same set.
+        # Over the methods with paper numbers (reference §5 has none for MAT): both sides compare one set.
         complete = {
             t: {a: s[a] for a in TABLE1[t]} for t, s in ours_table.items() if all(a in s for a in TABLE1[t])
         }
@@ -445,11 +445,12 @@ def gap_rows(layout: Layout, found: dict) -> list[str]:
 
 
 def paper_average_check() -> str:
-    """The paper's own Table I arithmetic, recomputed from SPEC 5's numbers."""
+    """The paper's own Table I arithmetic, recomputed from docs/reference.md §5's numbers."""
     c, name, b, gap = gap_of_averages(TABLE1)
     claim = PAPER_AVERAGE_CLAIM
     return (
-        "The paper's claim, recomputed from SPEC 5's Table I: the averages over the six sparse tasks are "
+        "The paper's claim, recomputed from its Table I (docs/reference.md §5): the averages over the six "
+        "sparse tasks are "
         f"CPIG {c:.2f} (paper: {claim['cpig']}) and {name.upper()} {b:.2f} (paper: {claim['hasac']}), a gap "
         f"of {gap:+.1%} (paper: about {claim['gap']:.0%}); the gap of averages is dominated by the two "
         f"HalfCheetah tasks' large returns. The average of the per-task gaps is {mean_of_gaps(TABLE1):+.1%}."
