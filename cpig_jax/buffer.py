@@ -345,7 +345,7 @@ def sample(spec: BufferSpec, buf: BufferState, key: jax.Array, batch_size: int, 
     """A `Batch` of `batch_size` slots drawn by `sample_slots`: their windows, tails and n-step pieces."""
     t, col = sample_slots(spec, buf, key, batch_size)
     states, obs = history_window(spec, buf, t, col)
-    # The episode's end, for bootstrapping the return-to-go of truncated episodes (SPEC 1.5, choice).
+    # The episode's end, for bootstrapping the return-to-go of truncated episodes (reference §1.5, choice).
     last = buf.episode_last[t, col]
     tail_states, tail_obs = history_window(spec, buf, last, col)
     steps_to_tail = (buf.t_in_episode[last, col] + 1 - buf.t_in_episode[t, col]).astype(jnp.float32)

@@ -97,7 +97,7 @@ class ConsistencyNet(nn.Module):
 
     `__call__(obs [..., obs_dim], u_in [..., act_dim], psi [..., m], guide_mask [...], tau [...])`
     returns [..., act_dim]. `u_in` is already scaled by c_in. guide_mask = 0 replaces psi by the null
-    input (zeros) and the mask flag tells the network which case it is in (SPEC §1.4). psi may have
+    input (zeros) and the mask flag tells the network which case it is in (reference §1.4). psi may have
     m = 0 (ablation without intentions). guide_mask and tau broadcast against obs.shape[:-1].
     `obs_norm`: a LayerNorm over the observation part only (`Config.feature_norm`).
     """

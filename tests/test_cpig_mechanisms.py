@@ -1,4 +1,4 @@
-"""CPIG's mechanisms measured at the learner level: they must change what the agents do (issue 12).
+"""CPIG's mechanisms measured at the learner level: they must change what the agents do.
 
 - self-reference moves the executed one-step actions toward the reference actions (CPIG vs w/o-SR),
 - B+ is empty on a sparse task before any reward and takes rewarded transitions once they exist,

@@ -142,7 +142,7 @@ def make_cpig(
         return intention.nearest_code(z_e, learner.codebook)[1]
 
     def guidance_masks(key: jax.Array, hp: HParams, shape: tuple[int, ...]) -> jax.Array:
-        """Intention mask M (SPEC 1.4): 1 with probability mask_keep_prob. Without an intention learner
+        """Intention mask M (reference §1.4): 1 with probability mask_keep_prob. Without an intention learner
         (w/o-IG) there is nothing to mask, so M = 1 and the policy never sees a random bit."""
         if not use_intention:
             return jnp.ones(shape)
@@ -432,8 +432,8 @@ SETTINGS = (
     _S("alpha", 1.0, float, "weight of the self-reference loss (choice)", non_negative),
     _S("beta", 0.2, float, "commitment weight", non_negative),
     _S("vq_decay", 0.99, float, "EMA decay of the codebook (mu = 1 - decay)", unit_open),
-    _S("mask_keep_prob", 0.8, float, "P(M = 1) during training (choice; SPEC 1.4)", unit_closed),
-    # --- diffusion policies of cpig_dm / cpig_dpm (SPEC 1.7; Diffusion-QL's "vp" schedule) ---
+    _S("mask_keep_prob", 0.8, float, "P(M = 1) during training (choice; reference §1.4)", unit_closed),
+    # --- diffusion policies of cpig_dm / cpig_dpm (reference §1.7; Diffusion-QL's "vp" schedule) ---
     _S("diffusion_steps", 10, int, "N, DDPM denoising steps", positive_int),
     _S("diffusion_beta_min", 0.1, float, "VP schedule beta(t) = beta_min + t (beta_max - beta_min)"),
     _S("diffusion_beta_max", 10.0, float, "VP schedule's largest beta"),
