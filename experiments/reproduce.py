@@ -203,25 +203,20 @@ SCALES = {
 def cells(table: str, envs: list[str] | None, algos: list[str] | None) -> list[tuple[str, str]]:
     """(task, cell algo label) of a table, in the table's order."""
     if table == "table1":
-        env_list, algo_list = envs or list(TABLE1), algos or list(rr.TABLE1_ALGOS)
+        env_list, for_task = envs or list(TABLE1), lambda e: rr.TABLE1_ALGOS
     elif table == "ablation":
-        env_list, algo_list = envs or list(TABLE1), algos or list(rr.ABLATION_ALGOS)
-    elif table == "exploration":
+        env_list, for_task = envs or list(TABLE1), lambda e: rr.ABLATION_ALGOS
+    elif table == "exploration":  # each task has its own variants
         env_list = envs or list(rr.EXPLORATION_VARIANTS)
-        for_task = lambda e: [*rr.EXPLORATION_BASELINES, *rr.EXPLORATION_VARIANTS.get(e, ())]
-        pairs = [(e, a) for e in env_list for a in (algos or for_task(e))]
-        unknown = sorted(set(env_list) - set(TABLE1))
-        if unknown:
-            raise SystemExit(f"unknown env(s) {', '.join(unknown)}; Table I envs: {', '.join(TABLE1)}")
-        return pairs
+        for_task = lambda e: (*rr.EXPLORATION_BASELINES, *rr.EXPLORATION_VARIANTS.get(e, ()))
     elif table == "reacher":
-        env_list, algo_list = envs or ["reacher4_2x1"], algos or list(rr.TABLE1_PAPER_ALGOS)
+        env_list, for_task = envs or ["reacher4_2x1"], lambda e: rr.TABLE1_PAPER_ALGOS
     else:
         raise ValueError(table)
     unknown = sorted(set(env_list) - set(TABLE1))
     if unknown:
         raise SystemExit(f"unknown env(s) {', '.join(unknown)}; Table I envs: {', '.join(TABLE1)}")
-    return [(e, a) for e in env_list for a in algo_list]
+    return [(e, a) for e in env_list for a in (algos or for_task(e))]
 
 
 @dataclasses.dataclass
