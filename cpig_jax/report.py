@@ -122,7 +122,7 @@ def read_run(path: Path) -> RunDir:
 def series_of(runs: list[RunDir], return_scale: str = "team_mean") -> list[Series]:
     """Every sweep point of every run, its evaluation returns on `return_scale` (envs.returns)."""
     return [
-        Series(run, point, scaled(rows, return_factor(run, return_scale)))
+        Series(run, point, returns.scale_rows(rows, return_factor(run, return_scale)))
         for run in runs
         for point, rows in outputs.group_by_point(run.rows, run.sweep_keys).items()
     ]
@@ -139,11 +139,6 @@ def return_factor(run: RunDir, return_scale: str) -> float:
     env = envs.make(config["env"], config["reward"], **dict(config.get("env_options") or {}))
     return returns.return_factor(config["env"], env.n_agents, return_scale)
 
-
-def scaled(rows: list[dict[str, Any]], factor: float) -> list[dict[str, Any]]:
-    if factor == 1.0:
-        return rows
-    return [{**r, **{k: r[k] * factor for k in ("eval_return", "eval_return_std") if k in r}} for r in rows]
 
 
 def seeds_text(n: int) -> str:

@@ -30,6 +30,16 @@ def return_factor(env: str, n_agents: int, scale: str) -> float:
     return 1.0
 
 
+RETURN_COLUMNS = ("eval_return", "eval_return_std")  # the metrics.csv columns a return scale applies to
+
+
+def scale_rows(rows: list[dict], factor: float) -> list[dict]:
+    """metrics.csv rows with their evaluation returns multiplied by `factor` (`return_factor`)."""
+    if factor == 1.0:
+        return rows
+    return [{**r, **{k: r[k] * factor for k in RETURN_COLUMNS if k in r}} for r in rows]
+
+
 def scale_label(env: str, scale: str) -> str:
     """How a table names the scale of `env`'s returns on `scale`."""
     summed = return_factor(env, 2, scale) != 1.0

@@ -228,14 +228,6 @@ def cell_env_options(cell_dir: Path) -> dict:
     return dict(json.loads(path.read_text()).get("config", {}).get("env_options") or {})
 
 
-def on_scale(rows: list[dict], factor: float) -> list[dict]:
-    """The rows with their evaluation returns multiplied by `factor` (a return scale, envs.returns)."""
-    if factor == 1.0:
-        return rows
-    keys = ("eval_return", "eval_return_std")
-    return [{**r, **{k: r[k] * factor for k in keys if k in r}} for r in rows]
-
-
 def collect(layout: Layout, cells: list[tuple[str, str]], column: str) -> dict[str, dict[str, tuple]]:
     """task -> method -> (Stat of `column`, rows, the cell's sparse reward text); returns on the layout's
     return scale; methods of a cell that has not run map to None."""
@@ -249,7 +241,7 @@ def collect(layout: Layout, cells: list[tuple[str, str]], column: str) -> dict[s
             continue
         options = {**layout.reward_options.get(task, {}), **cell_env_options(cell_dir)}
         n_agents = options.get("n_agents", MPE_AGENTS.get(task, 1))
-        rows = on_scale(rows, returns.return_factor(task, n_agents, layout.return_scale))
+        rows = returns.scale_rows(rows, returns.return_factor(task, n_agents, layout.return_scale))
         reward = reward_text(task, layout.reward, options)
         for method, group in methods_of(algo, rows).items():
             methods[method] = (last_stat(group, column), group, reward)
