@@ -57,6 +57,10 @@ VARIANTS = {
     "cpig_nstep5": ("cpig", ["--set", "n_step=5"]),
     "cpig_noise0.3": ("cpig", ["--set", "exploration_noise=0.3"]),
     "cpig_nstep5_noise0.3": ("cpig", ["--set", "n_step=5", "--set", "exploration_noise=0.3"]),
+    # which part of CPIG keeps it from exploring like HATD3 at HATD3's n-step target: the consistency
+    # policy (w/o-CP: a deterministic tanh MLP) or the intention guidance (w/o-IG)
+    "cpig_wo_cp_nstep5": ("cpig_wo_cp", ["--set", "n_step=5"]),
+    "cpig_wo_ig_nstep5": ("cpig_wo_ig", ["--set", "n_step=5"]),
 }
 DEFAULT_CELL_S = 60.0  # with --budget-s: a cell's expected time until one has finished (startup + compile)
 DEFAULT_GRACE_S = 60.0  # with --budget-s: running cells get SIGTERM this long before the budget ends

@@ -38,7 +38,13 @@ PAPER_AVERAGE_CLAIM = {"cpig": 291.9, "hasac": 244.3, "gap": 0.20}
 # CPIG with the options the exploration diagnosis motivates (docs/design_choices.md): HATD3's n-step TD
 # target on Reacher4 (5; on MPE HATD3's is 1, CPIG's default) and a larger Gaussian exploration noise.
 EXPLORATION_VARIANTS = {
-    "reacher4_2x1": ("cpig_nstep5", "cpig_noise0.3", "cpig_nstep5_noise0.3"),
+    "reacher4_2x1": (
+        "cpig_nstep5",
+        "cpig_noise0.3",
+        "cpig_nstep5_noise0.3",
+        "cpig_wo_cp_nstep5",
+        "cpig_wo_ig_nstep5",
+    ),
     "navigation": ("cpig_noise0.3",),
 }
 # run again in the exploration table's own cells, with the code that logs the stochasticity metrics
