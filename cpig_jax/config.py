@@ -1,10 +1,15 @@
 """Run configuration: one frozen, typed dataclass, validated eagerly (before anything is compiled).
 
 `Config` holds the settings every algorithm shares (env, loop, replay, the common learner rates) as
-fields, and the selected algorithm's own settings in `algo_settings`; those are declared by the algorithm's
-module (`cpig_jax.algos.registry`) and read as attributes like the fields (`config.code_dim`), their
-declared default when not given. `HParams` holds the algorithm's traced settings as arrays, so a sweep
-over them is one more vmap. `paper_config(env, reward)` gives the paper's settings for an env family.
+fields (declared in `cpig_jax.settings.SharedFields`), and the selected algorithm's own settings in
+`algo_settings`; those are declared by the algorithm's module (its `AlgorithmSpec` in
+`cpig_jax.algos.registry`) and read as attributes like the fields (`config.code_dim`), their declared
+default when not given; a setting of another algorithm is no attribute. `HParams` holds the algorithm's
+traced settings as arrays, so a sweep over them is one more vmap. `paper_config(env, reward)` gives the
+paper's settings for an env family.
+
+This module imports the registry (and with it the registered algorithms, which read `Config` and `HParams`
+as types only) and `cpig_jax.settings`; nothing it imports imports it back (`tests/test_imports.py`).
 """
 
 from __future__ import annotations
@@ -17,55 +22,15 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from cpig_jax.algos import registry
+from cpig_jax.settings import SHARED_TRACED, ConfigError, SharedFields
+
 MPE_ENVS = ("navigation", "reference")
-REFERENCE_LOSSES = ("reconstruction", "consistency")  # forms of eq. 12 (cpig_jax.consistency)
-SELECTIONS = ("argmax", "softmax")  # candidate-selection rules (cpig_jax.policies.select_candidate)
-
-
-class ConfigError(ValueError):
-    """A config field has a value outside its allowed range; the message names field, value and range."""
-
-
-def _registry():
-    from cpig_jax.algos import registry  # local: the algorithm modules import this one
-
-    return registry
 
 
 @dataclasses.dataclass(frozen=True, init=False)
-class Config:
-    # --- what to run ---
-    env: str = "navigation"  # registered env name (envs.registered())
-    reward: str = "dense"  # "dense" | "sparse"
-    algo: str = "cpig"  # a registered algorithm (cpig_jax.algos.registry.names())
-    env_options: tuple[
-        tuple[str, Any], ...
-    ] = ()  # extra keyword options for envs.make, as (key, value) pairs
-    seed: int = 0  # first seed; seeds are seed, seed+1, ..., seed+n_seeds-1
-    n_seeds: int = 1  # seeds run side by side in one vmapped program
-    # --- loop (counts are env steps per seed) ---
-    total_steps: int = 2_000_000  # env steps per seed
-    n_envs: int = 10  # parallel training envs per seed; one iteration steps each once
-    updates_per_step: int = (
-        10  # gradient updates per iteration (n_envs keeps Algorithm 1's 1 update per env step)
-    )
-    warmup_steps: int = (
-        10_000  # random actions, no updates, until this many env steps (rounded up to a chunk)
-    )
-    eval_every: int = 1_000  # env steps between evaluations; one jitted chunk per evaluation
-    eval_episodes: int = 20  # evaluation episodes (run in parallel), mask on, no exploration noise
-    # --- replay ---
-    buffer_size: int = 1_000_000  # transitions per seed (split evenly over n_envs)
-    batch_size: int = 256  # transitions per gradient update
-    history_len: int = 4  # observations per agent history (CPIG's intention encoder reads all of it)
-    n_step: int = 1  # TD target length of the algorithms that read the buffer's n-step fields [HARL]
-    # --- shared by the learners that use them (an algorithm lists the ones it traces) ---
-    feature_norm: bool = False  # LayerNorm over raw observation / critic inputs of off-policy nets (README)
-    actor_lr: float = 5e-4
-    critic_lr: float = 5e-4
-    gamma: float = 0.99  # discount; always traced (the buffer's returns-to-go use it)
-    tau: float = 0.005  # polyak rate of the critic targets
-    exploration_noise: float = 0.1  # std of Gaussian noise added to training actions (choice)
+class Config(SharedFields):
+    # --- the shared fields: `SharedFields` (cpig_jax/settings.py) ---
     # --- the algorithm's own settings (declared by its module), as sorted (key, value) pairs ---
     algo_settings: tuple[tuple[str, Any], ...] = ()
 
@@ -78,7 +43,7 @@ class Config:
         for key in [k for k in kwargs if k not in names]:
             settings[key] = kwargs.pop(key)
         for key in list(settings):
-            declared = _registry().setting(key)
+            declared = registry.setting(key)
             if declared is None:
                 raise TypeError(f"Config: unknown key {key!r} (neither a field nor an algorithm's setting)")
             if _same(settings[key], declared.default):
@@ -89,21 +54,29 @@ class Config:
         object.__setattr__(self, "algo_settings", tuple(sorted(settings.items())))
 
     def __getattr__(self, name: str) -> Any:
-        """An algorithm setting: its value in `algo_settings`, else its declared default."""
+        """A setting of the selected algorithm: its value in `algo_settings`, else its declared default.
+        AttributeError for any other name, a setting of another algorithm included (naming its owners)."""
         if name.startswith("__") or name == "algo_settings":
             raise AttributeError(name)
-        for key, value in object.__getattribute__(self, "algo_settings"):
-            if key == name:
-                return value
-        declared = _registry().setting(name)
-        if declared is None:
-            raise AttributeError(f"Config has no field or algorithm setting {name!r}")
-        return declared.default
+        algo = object.__getattribute__(self, "algo")
+        if algo not in registry.names():
+            raise AttributeError(f"Config has no field {name!r} (and algo={algo!r} is not registered)")
+        spec = registry.get(algo)
+        if name in spec.setting_names:
+            for key, value in object.__getattribute__(self, "algo_settings"):
+                if key == name:
+                    return value
+            return spec.setting(name).default
+        owners = registry.owners(name)
+        whose = f"a setting of {', '.join(owners)}, not of algo={algo}" if owners else "no field or setting"
+        raise AttributeError(
+            f"Config: {name!r} is {whose}; algo={algo}'s settings: {', '.join(spec.setting_names) or 'none'}"
+        )
 
     @property
-    def spec(self) -> Any:
+    def spec(self) -> registry.AlgorithmSpec:
         """The registry's `AlgorithmSpec` of `algo`."""
-        return _registry().get(self.algo)
+        return registry.get(self.algo)
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
@@ -169,16 +142,6 @@ def _same(a: Any, b: Any) -> bool:
     return type(a) is type(b) and a == b
 
 
-# The shared fields an algorithm may list as traced, with their checks (-> what is allowed, None if fine).
-SHARED_TRACED = {
-    "gamma": lambda v: None if 0.0 < v < 1.0 else "must lie in (0, 1)",
-    "tau": lambda v: None if 0.0 < v < 1.0 else "must lie in (0, 1)",
-    "actor_lr": lambda v: None if v > 0.0 else "must be > 0",
-    "critic_lr": lambda v: None if v > 0.0 else "must be > 0",
-    "exploration_noise": lambda v: None if v >= 0.0 else "must be >= 0",
-}
-
-
 @struct.dataclass
 class HParams:
     """The algorithm's traced settings as arrays (scalars per seed; a sweep stacks them on a leading axis),
@@ -220,7 +183,7 @@ def check_hparam(config: Config, name: str, value: Any) -> None:
     """A traced value: a finite number within the range its declaration allows."""
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ConfigError(f"{name}={value!r}: must be a finite number")
-    check = SHARED_TRACED.get(name) or _registry().setting(name).check
+    check = config.spec.setting(name).check  # an own setting or a shared traced one
     problem = check(value) if check else None
     if problem:
         raise ConfigError(f"{name}={value!r}: {problem}")
@@ -239,7 +202,7 @@ def validate_settings(config: Config) -> None:
     own = set(spec.setting_names)
     for key, _ in config.algo_settings:
         if key not in own:
-            holders = ", ".join(_registry().owners(key))
+            holders = ", ".join(registry.owners(key))
             raise ConfigError(f"{key}: a setting of {holders}, not of algo={config.algo}")
     for s in spec.settings:
         value = getattr(config, s.name)
@@ -289,7 +252,7 @@ def validate(config: Config) -> Config:
         check_hparam(config, name, getattr(config, name))
     validate_settings(config)
     if config.n_step > 1 and not spec.n_step:
-        n_step_algos = [n for n in _registry().names() if _registry().get(n).n_step]
+        n_step_algos = [n for n in registry.names() if registry.get(n).n_step]
         raise ConfigError(
             f"n_step={config.n_step}: only {', '.join(n_step_algos)} use n-step; algo={config.algo} needs 1"
         )
@@ -342,7 +305,7 @@ def paper_config(env: str, reward: str = "dense", **changes: Any) -> Config:
     else:
         base = Config(env=env, reward=reward, total_steps=5_000_000, eval_every=10_000, eval_episodes=40)
     algo = changes.get("algo", base.algo)
-    defaults = _registry().get(algo).defaults if algo in _registry().names() else {}
+    defaults = registry.get(algo).defaults if algo in registry.names() else {}
     base = base.replace(algo=algo)
     for key in (env_family(env), env):  # the family's settings, then the task's own
         base = base.replace(**defaults.get(key, {}))

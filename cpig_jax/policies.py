@@ -10,15 +10,18 @@ A `PolicyModel` is a bundle of pure functions for ONE agent (the learner vmaps o
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from cpig_jax import consistency, diffusion
-from cpig_jax.config import SELECTIONS, Config
 from cpig_jax.nn import MLP, normalize_features
+from cpig_jax.settings import SELECTIONS
+
+if TYPE_CHECKING:  # a type only: cpig_jax.config imports the registry, whose algorithms import this module
+    from cpig_jax.config import Config
 
 
 class PolicyModel(NamedTuple):

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from flax import struct
 
-from cpig_jax import cli_config
+from cpig_jax import cli_config, settings
 from cpig_jax.algos import registry
 from cpig_jax.algos.base import Algorithm
-from cpig_jax.config import ConfigError, make_hparams
+from cpig_jax.config import Config, ConfigError, make_hparams
 from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
 from tests.toy_env import ToyEnv
 
@@ -100,9 +100,9 @@ def make_toy(config, env) -> Algorithm:
 
 
 SETTINGS = (
-    registry.Setting("toy_step_size", 0.1, float, "traced, sweepable", registry.positive),
-    registry.Setting("toy_noise", 0.0, float, "exploration noise std (0: actions show the code exactly)"),
-    registry.Setting("toy_rollout", 5, int, "rollout length of toy_rollout", registry.positive_int),
+    settings.Setting("toy_step_size", 0.1, float, "traced, sweepable", settings.positive),
+    settings.Setting("toy_noise", 0.0, float, "exploration noise std (0: actions show the code exactly)"),
+    settings.Setting("toy_rollout", 5, int, "rollout length of toy_rollout", settings.positive_int),
 )
 
 
@@ -203,3 +203,28 @@ def test_toy_on_policy_gets_latents_in_its_trajectory(toy):
     assert int(learner.updates) == config.n_chunks * config.iters_per_chunk
     assert float(learner.batch_code_matches) == int(learner.updates)  # Trajectory.latent = the acting latent
     assert int(learner.observe_calls) == config.total_steps // config.n_envs
+
+
+def test_config_reads_its_own_algorithms_settings_with_their_defaults():
+    assert Config(algo="cpig").code_dim == 128
+    assert Config(algo="cpig", code_dim=4).code_dim == 4
+    assert Config(algo="hatd3").hatd3_policy_delay == registry.get("hatd3").setting("hatd3_policy_delay").default
+
+
+def test_config_has_no_attribute_for_another_algorithms_setting():
+    with pytest.raises(AttributeError) as err:
+        Config(algo="hatd3").code_dim
+    message = str(err.value)
+    assert "'code_dim' is a setting of cpig" in message and "not of algo=hatd3" in message
+    assert all(key in message for key in registry.get("hatd3").setting_names)  # the allowed keys
+    with pytest.raises(AttributeError, match="not of algo=hatd3"):  # given, it is still not hatd3's
+        Config(algo="hatd3", code_dim=4).code_dim
+    with pytest.raises(AttributeError, match="'no_such_key' is no field or setting; algo=cpig's settings"):
+        Config(algo="cpig").no_such_key
+    assert not hasattr(Config(algo="mappo"), "code_dim")
+
+
+def test_a_registered_algorithms_settings_are_attributes_of_its_configs_only(toy):
+    assert Config(algo="toy").toy_step_size == 0.1
+    with pytest.raises(AttributeError, match="'toy_step_size' is a setting of toy, toy_rollout, not of algo=cpig"):
+        Config(algo="cpig").toy_step_size

@@ -8,10 +8,14 @@ the names it provides: `cpig.py` for CPIG and its variants, which share one lear
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from cpig_jax.algos import cpig, hasac, hatd3, mappo, mat, registry  # noqa: E402, F401, I001  (registration)
 from cpig_jax.algos.base import Algorithm
-from cpig_jax.config import Config
 from envs.core import MultiAgentEnv
+
+if TYPE_CHECKING:  # a type only: cpig_jax.config imports the registry, which imports this package
+    from cpig_jax.config import Config
 
 
 def make_algorithm(config: Config, env: MultiAgentEnv) -> Algorithm:

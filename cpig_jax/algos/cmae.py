@@ -33,8 +33,8 @@ from cpig_jax.algos import hatd3
 from cpig_jax.algos.base import Algorithm
 from cpig_jax.algos.hatd3 import METRICS as HATD3_METRICS
 from cpig_jax.algos.hatd3 import HATD3Learner, make_hatd3
-from cpig_jax.algos.registry import AlgorithmSpec, Setting, positive, positive_int, register, unit_closed
-from cpig_jax.config import ConfigError
+from cpig_jax.algos.registry import AlgorithmSpec, register
+from cpig_jax.settings import ConfigError, Setting, positive, positive_int, unit_closed
 
 # The exploration learner's critic loss and Q, the batch's mean goal reward, the current probability of an
 # exploration episode, and the mean over restricted spaces of the cells visited so far.

@@ -36,7 +36,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -44,21 +44,16 @@ import jax.numpy as jnp
 from flax import struct
 
 from cpig_jax.algos.base import Algorithm
-from cpig_jax.algos.registry import (
-    AlgorithmSpec,
-    Setting,
-    non_negative,
-    positive,
-    positive_int,
-    register,
-    widths,
-)
+from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.cem import cem_maximize, check_cem_sizes
-from cpig_jax.config import Config, ConfigError, HParams
 from cpig_jax.mixing import QMixer
 from cpig_jax.nn import MLP
 from cpig_jax.optim import adam, init_opt, tree_ema
+from cpig_jax.settings import ConfigError, Setting, non_negative, positive, positive_int, widths
 from envs.core import MultiAgentEnv
+
+if TYPE_CHECKING:  # read as types only: cpig_jax.config imports the registry, which imports this module
+    from cpig_jax.config import Config, HParams
 
 METRICS = ("td_loss", "mi_loss", "q_tot_mean", "z_policy_loss", "z_entropy")
 

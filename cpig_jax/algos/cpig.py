@@ -17,6 +17,7 @@ stochastic the behaviour policy is (`action_std_z`, `action_std_total`; the `beh
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -24,20 +25,8 @@ from flax import struct
 
 from cpig_jax import intention, losses
 from cpig_jax.algos.base import Algorithm
-from cpig_jax.algos.registry import (
-    AlgorithmSpec,
-    Setting,
-    non_negative,
-    one_of,
-    positive,
-    positive_int,
-    register,
-    unit_closed,
-    unit_open,
-    widths,
-)
+from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.buffer import Batch
-from cpig_jax.config import REFERENCE_LOSSES, SELECTIONS, Config, ConfigError, HParams
 from cpig_jax.critics import TwinCritic, make_twin_critic
 from cpig_jax.optim import adam, init_opt, tree_ema
 from cpig_jax.policies import (
@@ -49,7 +38,23 @@ from cpig_jax.policies import (
     make_policy,
     select_candidate,
 )
+from cpig_jax.settings import (
+    REFERENCE_LOSSES,
+    SELECTIONS,
+    ConfigError,
+    Setting,
+    non_negative,
+    one_of,
+    positive,
+    positive_int,
+    unit_closed,
+    unit_open,
+    widths,
+)
 from envs.core import MultiAgentEnv
+
+if TYPE_CHECKING:  # read as types only: cpig_jax.config imports the registry, which imports this module
+    from cpig_jax.config import Config, HParams
 
 METRICS = (
     "critic_loss",

@@ -19,6 +19,7 @@ observation of the history as input.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -28,14 +29,17 @@ from flax import struct
 from cpig_jax import losses
 from cpig_jax.algos.base import Algorithm
 from cpig_jax.algos.hatd3 import make_harl_critic
-from cpig_jax.algos.registry import AlgorithmSpec, Setting, positive, register
+from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.algos.sequential import HARL_COMMON, HARL_SETTINGS, random_order, sequential_update
 from cpig_jax.buffer import Batch
-from cpig_jax.config import Config, ConfigError, HParams
 from cpig_jax.nn import MLP
 from cpig_jax.optim import adam, init_opt, tree_ema
 from cpig_jax.policies import STD_DRAWS, STD_METRICS, STD_STATES, action_std
+from cpig_jax.settings import ConfigError, Setting, positive
 from envs.core import MultiAgentEnv
+
+if TYPE_CHECKING:  # read as types only: cpig_jax.config imports the registry, which imports this module
+    from cpig_jax.config import Config, HParams
 
 METRICS = ("critic_loss", "actor_loss", "q_mean", "entropy", "alpha", "critic_alpha") + STD_METRICS
 NO_CLIP = math.inf  # HARL's off-policy learners do not clip gradients

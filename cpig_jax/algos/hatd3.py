@@ -15,6 +15,7 @@ clips none off-policy), the last observation of the history as input.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -22,14 +23,17 @@ from flax import struct
 
 from cpig_jax import losses
 from cpig_jax.algos.base import Algorithm
-from cpig_jax.algos.registry import AlgorithmSpec, Setting, non_negative, positive_int, register
+from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.algos.sequential import HARL_COMMON, HARL_SETTINGS, random_order, sequential_update
 from cpig_jax.buffer import Batch
-from cpig_jax.config import Config, HParams
 from cpig_jax.critics import TwinCritic
 from cpig_jax.nn import MLP
 from cpig_jax.optim import adam, init_opt, tree_ema
+from cpig_jax.settings import Setting, non_negative, positive_int
 from envs.core import MultiAgentEnv
+
+if TYPE_CHECKING:  # read as types only: cpig_jax.config imports the registry, which imports this module
+    from cpig_jax.config import Config, HParams
 
 METRICS = ("critic_loss", "actor_loss", "q_mean", "actor_updated")
 NO_CLIP = math.inf  # HARL's off-policy learners do not clip gradients

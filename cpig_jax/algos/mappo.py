@@ -13,6 +13,7 @@ normaliser is updated once per rollout (MAPPO updates it per minibatch on the sa
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import flax.linen as nn
 import jax
@@ -20,20 +21,14 @@ import jax.numpy as jnp
 from flax import struct
 
 from cpig_jax.algos.base import Algorithm, Trajectory
-from cpig_jax.algos.registry import (
-    AlgorithmSpec,
-    Setting,
-    non_negative,
-    positive,
-    positive_int,
-    register,
-    unit_closed,
-    widths,
-)
-from cpig_jax.config import Config, ConfigError, HParams
+from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.nn import orthogonal
 from cpig_jax.optim import adam, init_opt
+from cpig_jax.settings import ConfigError, Setting, non_negative, positive, positive_int, unit_closed, widths
 from envs.core import MultiAgentEnv
+
+if TYPE_CHECKING:  # read as types only: cpig_jax.config imports the registry, which imports this module
+    from cpig_jax.config import Config, HParams
 
 METRICS = (
     "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "policy_std", "value_mean",

@@ -18,6 +18,7 @@ encoder and decoder. The std is state-independent, std = 0.5 sigmoid(w) with w a
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import flax.linen as nn
 import jax
@@ -37,20 +38,14 @@ from cpig_jax.algos.mappo import (
     value_norm_stats,
     value_norm_update,
 )
-from cpig_jax.algos.registry import (
-    AlgorithmSpec,
-    Setting,
-    non_negative,
-    one_of,
-    positive,
-    positive_int,
-    register,
-    unit_closed,
-)
-from cpig_jax.config import Config, ConfigError, HParams
+from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.nn import orthogonal
 from cpig_jax.optim import adam, init_opt
+from cpig_jax.settings import ConfigError, Setting, non_negative, one_of, positive, positive_int, unit_closed
 from envs.core import MultiAgentEnv
+
+if TYPE_CHECKING:  # read as types only: cpig_jax.config imports the registry, which imports this module
+    from cpig_jax.config import Config, HParams
 
 METRICS = (
     "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "policy_std", "value_mean",

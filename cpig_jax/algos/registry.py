@@ -1,10 +1,13 @@
 """The algorithm registry: each algorithm declares everything about itself once, in its own module.
 
-An `AlgorithmSpec` names one algorithm and carries its settings (name, default, type, check), which of
+An `AlgorithmSpec` names one algorithm and carries its settings (`cpig_jax.settings.Setting`: name,
+default, type, check), which of
 the settings are traced (sweepable `HParams`), its per-env-family defaults, whether it is on-policy (and
 its rollout length) and its builder. `register` collects the specs; the trainer, `Config`, the CLI and the
 policies ask the registry and know no algorithm by name. The built-in algorithms register themselves when
-`cpig_jax.algos` is imported (this module's package), so any import of the registry sees them.
+`cpig_jax.algos` is imported (this module's package), so any import of the registry sees them. This module
+imports `cpig_jax.settings` only: `cpig_jax.config` imports the registry, never the other way round (the
+algorithms read `Config` as a type only), so there is no import cycle (`tests/test_imports.py`).
 
 Key namespace (docs/algorithms.md, "Config keys"): a key is either a shared `Config` field or a setting of one
 or more algorithms. A key declared by several algorithms (CPIG's settings by its variants, `harl_*` by HATD3
@@ -17,23 +20,14 @@ from __future__ import annotations
 import dataclasses
 import difflib
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from cpig_jax.config import SHARED_TRACED, Config, ConfigError
+from cpig_jax.settings import SHARED_FIELD_NAMES, SHARED_TRACED, ConfigError, Setting
+
+if TYPE_CHECKING:  # the config looks algorithms up here; this module reads it as a type only
+    from cpig_jax.config import Config
 
 FAMILIES = ("mpe", "mujoco")  # env-family keys of `AlgorithmSpec.defaults` (an env name is also allowed)
-
-
-@dataclasses.dataclass(frozen=True)
-class Setting:
-    """One algorithm setting: a config key with its default, its type (what the CLI coerces strings to)
-    and a check returning what is allowed when a value is not (None when it is)."""
-
-    name: str
-    default: Any
-    type: Any  # int, float, bool, str or tuple[int, ...]
-    doc: str
-    check: Callable[[Any], str | None] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +35,7 @@ class AlgorithmSpec:
     """Everything the rest of the package knows about one algorithm name.
 
     build(config, env) -> `Algorithm` (cpig_jax.algos.base). `traced`: the settings that become `HParams`
-    fields (its own, or the shared ones in `config.SHARED_TRACED`); `gamma` is always traced (the
+    fields (its own, or the shared ones in `settings.SHARED_TRACED`); `gamma` is always traced (the
     trainer's returns-to-go need it). `defaults`: family ("mpe" | "mujoco") or env name -> settings of any
     key, applied by `config.paper_config` (family first, then the env's own). `rollout_length(config)`:
     env steps per env per iteration of an on-policy algorithm (None: off-policy, replay + `update`).
@@ -72,6 +66,13 @@ class AlgorithmSpec:
         """The traced settings in HParams order: gamma, then the declared ones."""
         return ("gamma",) + tuple(n for n in self.traced if n != "gamma")
 
+    def setting(self, key: str) -> Setting | None:
+        """The declaration of `key`: one of its own settings or a shared traced one (None if neither)."""
+        for s in self.settings:
+            if s.name == key:
+                return s
+        return SHARED_TRACED.get(key)
+
 
 _SPECS: dict[str, AlgorithmSpec] = {}
 
@@ -81,7 +82,7 @@ def register(spec: AlgorithmSpec) -> AlgorithmSpec:
     another algorithm's declaration of the same key."""
     if spec.name in _SPECS:
         raise ValueError(f"algorithm {spec.name!r} is already registered")
-    shared = {f.name for f in dataclasses.fields(Config)}
+    shared = set(SHARED_FIELD_NAMES)
     own = spec.setting_names
     if len(set(own)) != len(own):
         raise ValueError(f"algorithm {spec.name!r}: a setting is declared twice in {own}")
@@ -133,49 +134,3 @@ def setting(key: str) -> Setting | None:
 def owners(key: str) -> tuple[str, ...]:
     """The algorithms that declare `key`."""
     return tuple(n for n, spec in _SPECS.items() if key in spec.setting_names)
-
-
-# --- checks shared by the algorithms' settings: each returns what is allowed, or None when fine ---
-
-
-def positive_int(v: Any) -> str | None:
-    ok = isinstance(v, int) and not isinstance(v, bool) and v >= 1
-    return None if ok else "must be an integer >= 1"
-
-
-def positive(v: Any) -> str | None:
-    return None if _number(v) and v > 0 else "must be > 0"
-
-
-def non_negative(v: Any) -> str | None:
-    return None if _number(v) and v >= 0 else "must be a number >= 0"
-
-
-def unit_open(v: Any) -> str | None:
-    return None if _number(v) and 0.0 < v < 1.0 else "must lie in (0, 1)"
-
-
-def unit_closed(v: Any) -> str | None:
-    return None if _number(v) and 0.0 <= v <= 1.0 else "must lie in [0, 1]"
-
-
-def widths(v: Any) -> str | None:
-    ok = (
-        isinstance(v, tuple)
-        and v
-        and all(isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in v)
-    )
-    return None if ok else "must be a non-empty list of integers >= 1"
-
-
-def one_of(*allowed: Any) -> Callable[[Any], str | None]:
-    def check(v: Any) -> str | None:
-        return None if v in allowed else f"allowed: {', '.join(map(str, allowed))}"
-
-    return check
-
-
-def _number(v: Any) -> bool:
-    import math
-
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)

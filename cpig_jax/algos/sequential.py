@@ -14,7 +14,7 @@ from typing import Any
 
 import jax
 
-from cpig_jax.algos.registry import Setting, widths
+from cpig_jax.settings import Setting, widths
 
 # Settings of HARL's learners, declared by both HATD3 and HASAC (docs/reference.md §2; HARL MAMuJoCo
 # defaults).

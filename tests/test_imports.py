@@ -1,0 +1,161 @@
+"""No import cycle in `cpig_jax` or `envs`, counting the imports inside functions as well as the top-level ones.
+
+The graph is read from the source (ast), not from an interpreter: every `import` / `from ... import` in a
+module, at any depth, is an edge to the imported module and to each package above it (importing
+`cpig_jax.algos.registry` runs `cpig_jax/algos/__init__.py`), except the packages that contain the
+importing module (they are being imported already when it runs). Imports under `if TYPE_CHECKING:` never
+run and are left out. `python tests/test_imports.py` prints the cycles, if any.
+"""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("cpig_jax", "envs")
+
+
+def modules(root: Path, packages: tuple[str, ...]) -> dict[str, Path]:
+    """Dotted module name -> source file, for every .py file of `packages` under `root`."""
+    found = {}
+    for package in packages:
+        for file in sorted((root / package).rglob("*.py")):
+            parts = file.relative_to(root).with_suffix("").parts
+            found[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = file
+    return found
+
+
+def _type_checking(node: ast.If) -> bool:
+    test = node.test
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
+
+
+def _imports(node: ast.AST) -> list[ast.Import | ast.ImportFrom]:
+    """Every import statement under `node`, at any depth, except the bodies of `if TYPE_CHECKING:`."""
+    found = []
+    for child in ast.iter_child_nodes(node):
+        if isinstance(child, ast.If) and _type_checking(child):
+            children = child.orelse
+        else:
+            children = [child]
+        for c in children:
+            if isinstance(c, ast.Import | ast.ImportFrom):
+                found.append(c)
+            found += _imports(c)
+    return found
+
+
+def import_graph(root: Path = ROOT, packages: tuple[str, ...] = PACKAGES) -> dict[str, set[str]]:
+    """Module -> the modules of `packages` that importing it runs an import of (see the module docstring)."""
+    files = modules(root, packages)
+    graph = {}
+    for name, file in files.items():
+        package = name if file.name == "__init__.py" else name.rpartition(".")[0]
+        targets = set()
+        for node in _imports(ast.parse(file.read_text(), str(file))):
+            if isinstance(node, ast.Import):
+                imported = [alias.name for alias in node.names]
+            else:
+                base = node.module or ""
+                if node.level:  # relative: from the importing module's package upwards
+                    parts = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join(parts + ([base] if base else []))
+                imported = [base] + [f"{base}.{alias.name}" for alias in node.names]
+            for dotted in imported:
+                parts = dotted.split(".")
+                for i in range(1, len(parts) + 1):
+                    target = ".".join(parts[:i])
+                    if target in files and not (name == target or name.startswith(target + ".")):
+                        targets.add(target)
+        graph[name] = targets
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """One cycle (a -> b -> ... -> a) through each group of mutually importing modules (none: [])."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    groups = []
+
+    def visit(v: str) -> None:  # Tarjan's strongly connected components
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = set()
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                group.add(w)
+                if w == v:
+                    break
+            if len(group) > 1:
+                groups.append(group)
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return [_cycle_in(graph, group) for group in groups]
+
+
+def _cycle_in(graph: dict[str, set[str]], group: set[str]) -> list[str]:
+    """A shortest cycle through the alphabetically first module of `group` (breadth-first)."""
+    start = min(group)
+    paths = {start: [start]}
+    frontier = [start]
+    while frontier:
+        nxt = []
+        for v in frontier:
+            for w in sorted(graph[v] & group):
+                if w == start:
+                    return paths[v] + [start]
+                if w not in paths:
+                    paths[w] = paths[v] + [w]
+                    nxt.append(w)
+        frontier = nxt
+    raise AssertionError(f"no cycle through {start}")  # a strongly connected group always has one
+
+
+def test_cpig_jax_and_envs_have_no_import_cycle():
+    found = cycles(import_graph())
+    assert not found, "import cycles:\n" + "\n".join(" -> ".join(c) for c in found)
+
+
+def test_the_graph_sees_the_config_registry_edge_and_no_way_back():
+    graph = import_graph()
+    assert "cpig_jax.algos.registry" in graph["cpig_jax.config"]
+    assert "cpig_jax.algos" in graph["cpig_jax.config"]  # the package runs: its algorithms register
+    assert graph["cpig_jax.settings"] == set()  # the leaf
+    assert graph["cpig_jax.algos.registry"] == {"cpig_jax.settings"}
+
+
+def test_a_cycle_through_an_import_inside_a_function_is_found(tmp_path):
+    pkg = tmp_path / "pkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from pkg.sub import b\n")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / "b.py").write_text("def f():\n    from .. import c\n")
+    (pkg / "c.py").write_text("import typing\nif typing.TYPE_CHECKING:\n    import pkg.a\n")
+    graph = import_graph(tmp_path, ("pkg",))
+    assert cycles(graph) == []  # c -> a only under TYPE_CHECKING
+    (pkg / "c.py").write_text("def g():\n    import pkg.a\n")
+    assert cycles(import_graph(tmp_path, ("pkg",))) == [["pkg.a", "pkg.sub.b", "pkg.c", "pkg.a"]]
+
+
+if __name__ == "__main__":
+    found = cycles(import_graph())
+    print("\n".join(" -> ".join(c) for c in found) or "no import cycle")
+    sys.exit(1 if found else 0)
