@@ -1,4 +1,4 @@
-"""No import cycle in `cpig_jax` or `envs`, counting the imports inside functions as well as the top-level ones.
+"""No import cycle in `cpig_jax` or `envs`, counting the imports inside functions as well as top-level ones.
 
 The graph is read from the source (ast), not from an interpreter: every `import` / `from ... import` in a
 module, at any depth, is an edge to the imported module and to each package above it (importing

@@ -208,23 +208,27 @@ def test_toy_on_policy_gets_latents_in_its_trajectory(toy):
 def test_config_reads_its_own_algorithms_settings_with_their_defaults():
     assert Config(algo="cpig").code_dim == 128
     assert Config(algo="cpig", code_dim=4).code_dim == 4
-    assert Config(algo="hatd3").hatd3_policy_delay == registry.get("hatd3").setting("hatd3_policy_delay").default
+    assert (
+        Config(algo="hatd3").hatd3_policy_delay == registry.get("hatd3").setting("hatd3_policy_delay").default
+    )
 
 
 def test_config_has_no_attribute_for_another_algorithms_setting():
     with pytest.raises(AttributeError) as err:
-        Config(algo="hatd3").code_dim
+        _ = Config(algo="hatd3").code_dim
     message = str(err.value)
     assert "'code_dim' is a setting of cpig" in message and "not of algo=hatd3" in message
     assert all(key in message for key in registry.get("hatd3").setting_names)  # the allowed keys
     with pytest.raises(AttributeError, match="not of algo=hatd3"):  # given, it is still not hatd3's
-        Config(algo="hatd3", code_dim=4).code_dim
+        _ = Config(algo="hatd3", code_dim=4).code_dim
     with pytest.raises(AttributeError, match="'no_such_key' is no field or setting; algo=cpig's settings"):
-        Config(algo="cpig").no_such_key
+        _ = Config(algo="cpig").no_such_key
     assert not hasattr(Config(algo="mappo"), "code_dim")
 
 
 def test_a_registered_algorithms_settings_are_attributes_of_its_configs_only(toy):
     assert Config(algo="toy").toy_step_size == 0.1
-    with pytest.raises(AttributeError, match="'toy_step_size' is a setting of toy, toy_rollout, not of algo=cpig"):
-        Config(algo="cpig").toy_step_size
+    with pytest.raises(
+        AttributeError, match="'toy_step_size' is a setting of toy, toy_rollout, not of algo=cpig"
+    ):
+        _ = Config(algo="cpig").toy_step_size
