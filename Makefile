@@ -62,8 +62,8 @@ lint: $(STAMP)
 	$(BIN)/ruff check cpig_jax envs experiments tests
 
 bench: $(STAMP)
-	JAX_PLATFORMS=$${JAX_PLATFORMS:-cpu} $(BIN)/python experiments/bench_envs.py
-	JAX_PLATFORMS=$${JAX_PLATFORMS:-cpu} $(BIN)/python experiments/bench_train.py
+	JAX_PLATFORMS=$${JAX_PLATFORMS:-cpu} $(BIN)/python experiments/bench.py envs
+	JAX_PLATFORMS=$${JAX_PLATFORMS:-cpu} $(BIN)/python experiments/bench.py train
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -54,7 +54,7 @@ BEHAVIOUR_STATES = STD_STATES  # buffer states `behaviour_metrics` is given once
 
 
 class TrainerParts(NamedTuple):
-    """The pieces a chunk is built from, for tools that look inside one (experiments/hlo_chunk.py)."""
+    """The pieces a chunk is built from, for tools that look inside one (`bench.py census-chunk`)."""
 
     algo: Algorithm
     acting: Acting

@@ -7,7 +7,7 @@ On the device machine, from the repository root (or a clean copy of it), with th
 its image lacks (mujoco, mujoco-mjx, brax and what they need) carried in `.whl/`: they are installed with
 pip into a private folder (`--site`, default /tmp/site) put first on the children's PYTHONPATH, beside the
 image's own JAX. Each preset is a list of jobs, every job one command (`experiments/reproduce.py`,
-`experiments/bench_time.py`, `python -m cpig_jax.run`, ...); all jobs start at once and share the card,
+`experiments/bench.py time`, `python -m cpig_jax.run`, ...); all jobs start at once and share the card,
 each with its own log under `<out>/logs/`, and the reproduction jobs get `--budget-s` so their cells stop
 with a checkpoint before the time is up. When every job is done (or the budget is over: jobs still running
 get SIGTERM, then SIGKILL), the results folders the preset names are packed into `<out>/results.tgz`
@@ -96,13 +96,14 @@ PRESETS: dict[str, Preset] = {
         ),
     ),
     "speed": Preset(
-        "bench_time.py section 1 rows (Navigation, HalfCheetah 2x3; HATD3, CPIG, MAT, CMAVEN, CMAE; 1 and 5 "
+        "bench.py time section 1 rows (Navigation, HalfCheetah 2x3; HATD3, CPIG, MAT, CMAVEN, CMAE; 1 and 5 "
         "seeds) and the real run's throughput (CPIG, sparse Navigation, 5 seeds, 100k steps)",
         (
             Job(
                 "bench",
-                (PY, "experiments/bench_time.py", "--sections", "1", "--envs", "navigation,halfcheetah_2x3",
-                 "--algos", "hatd3,cpig,mat,cmaven,cmae", "--out", "{out}/bench_time.md"),
+                (PY, "experiments/bench.py", "time", "--sections", "1",
+                 "--envs", "navigation,halfcheetah_2x3", "--algos", "hatd3,cpig,mat,cmaven,cmae",
+                 "--out", "{out}/bench.md"),
             ),
             Job(
                 "run",

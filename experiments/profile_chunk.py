@@ -1,6 +1,6 @@
 """Where one training chunk's time goes: a JAX profiler trace of one timed chunk, summarised per op.
 
-Builds the same config as experiments/bench_time.py section 1 (batch 256, the paper's sizes, one env step +
+Builds the same config as `experiments/bench.py time` section 1 (batch 256, the paper's sizes, one env step +
 one update per iteration), compiles and warms the learning chunk, then traces one more chunk with
 `jax.profiler.trace(..., create_perfetto_trace=True)` and reads the Perfetto JSON it writes (no TensorBoard
 needed). Printed: wall time per iteration; per device (or host) process the busy time, the number of
@@ -31,8 +31,7 @@ if __package__ in (None, ""):  # run as a file: import this checkout's `envs`, `
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cpig_jax.config import validate  # noqa: E402
-from experiments.bench_time import iteration_config  # noqa: E402
-from experiments.bench_train import warmed_up  # noqa: E402
+from experiments.bench import iteration_config, warmed_up  # noqa: E402
 
 
 def summarise(trace_file: str, n_iters: int, top: int) -> list[str]:

@@ -4,7 +4,7 @@ numbers (docs/reference.md §5).
     python experiments/reproduce.py table1     # sparse rewards, CPIG vs HATD3 / HASAC / MAPPO / CMAE, 5 seeds
     python experiments/reproduce.py ablation   # CPIG vs -w/o-CP / -w/o-IG / -w/o-SR, mask-probability sweep
     python experiments/reproduce.py reacher    # Reacher4 target coverage during exploration (Table I's cells)
-    python experiments/reproduce.py table2     # timings: runs experiments/bench_time.py section 1
+    python experiments/reproduce.py table2     # timings: runs `experiments/bench.py time` section 1
     python experiments/reproduce.py table1 --report-only   # tables and figures from the committed results
     python experiments/reproduce.py all --report-only      # every table's, and all of RESULTS.md's sections
 
@@ -630,9 +630,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     if args.table == "table2":
-        from experiments import bench_time
+        from experiments import bench
 
-        bench_time.main(["--sections", "1", *(["--smoke"] if args.smoke else [])])
+        bench.main(["time", "--sections", "1", *(["--smoke"] if args.smoke else [])])
         return 0
     if args.table == "all":
         if not args.report_only:

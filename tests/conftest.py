@@ -90,7 +90,7 @@ def pytest_configure(config: pytest.Config) -> None:
 SPREAD = {"test_learning_baselines.py"}
 HEAVY_FIRST = [
     "test_mamujoco_parity.py",  # ~190 s, MJX compiles
-    "test_bench_time.py",  # ~130 s, subprocess
+    "test_bench.py",  # ~130 s, subprocesses
     "test_mamujoco_env.py",  # ~130 s, MJX compiles
     "test_learning.py",  # ~120 s
     "test_cpig_mechanisms.py",  # ~100-150 s, three learners trained on fixed batches

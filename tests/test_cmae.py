@@ -290,9 +290,9 @@ def test_exploration_policy_learns_to_reach_its_goal_cell():
 
 
 def test_experiment_scripts_take_cmae():
-    """`reproduce.py table1` runs a cmae cell per task, and bench_time's iteration config builds for it."""
+    """`reproduce.py table1` runs a cmae cell per task, and `bench.py time`'s iteration config takes it."""
     from experiments import reproduce
-    from experiments.bench_time import iteration_config
+    from experiments.bench import iteration_config
 
     assert ("navigation", "cmae") in reproduce.cells("table1", ["navigation"], None)
     for env in ("navigation", "halfcheetah_2x3"):

@@ -19,9 +19,7 @@ SCRIPTS = sorted(
 
 
 def test_the_scripts_are_found():
-    assert {"bench_time.py", "bench_train.py", "bench_envs.py", "reproduce.py", "hlo_update.py"} <= set(
-        SCRIPTS
-    )
+    assert {"bench.py", "profile_chunk.py", "reproduce.py"} <= set(SCRIPTS)
     assert "reproduce_report.py" not in SCRIPTS
 
 

@@ -14,7 +14,7 @@ import envs
 from cpig_jax.algos import mat
 from cpig_jax.config import Config, ConfigError, make_hparams, paper_config, validate
 from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
-from experiments.bench_time import iteration_config
+from experiments.bench import iteration_config
 from tests import test_learning_baselines as baselines
 from tests.learning_utils import random_policy_return, train_evals
 from tests.toy_env import ToyEnv
@@ -167,7 +167,7 @@ def test_config_counts_defaults_and_validation():
     assert (mujoco.actor_lr, mujoco.mat_rollout_length, mujoco.mat_minibatches) == (5e-5, 100, 40)
     assert (mujoco.mat_entropy_coef, mujoco.mat_grad_clip, mujoco.n_envs) == (0.001, 0.5, 50)
     assert mujoco.eval_every % mujoco.steps_per_iteration == 0
-    # bench_time's per-iteration rows take the on-policy algorithms with their own envs and whole rollouts.
+    # `bench.py time`'s per-iteration rows take on-policy algorithms with their own envs and whole rollouts.
     bench = iteration_config("halfcheetah_2x3", "mat", "default", None, 200, False)
     assert (bench.n_envs, bench.mat_rollout_length, bench.eval_every) == (50, 100, 10_000)
     assert iteration_config("navigation", "mat", "default", None, 5, True).iters_per_chunk == 1

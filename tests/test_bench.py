@@ -1,4 +1,4 @@
-"""experiments/bench_time.py --smoke runs end to end on CPU and prints its table."""
+"""experiments/bench.py: its subcommands run end to end on CPU (--smoke: tiny sizes) and print reports."""
 
 import os
 import subprocess
@@ -9,11 +9,29 @@ import pytest
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def test_envs_smoke(tmp_path):
+    out = tmp_path / "bench.md"
+    result = subprocess.run(
+        [sys.executable, "experiments/bench.py", "envs", "--smoke", "--out", str(out)],
+        cwd=REPO,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    table = out.read_text()
+    for name in ("navigation", "reference"):
+        assert f"| {name} | mpe2 python | 1 |" in table
+        assert f"| {name} | jax cpu | 2 |" in table
+    assert "jax 0." in table and "command: `python experiments/bench.py envs --smoke --out" in table
+
+
 @pytest.mark.slow
-def test_bench_time_smoke():
+def test_time_smoke():
     """Sections 1 (iterations), 4 (memory) and 5 (4 seeds sharded over 2 forced CPU devices) end to end."""
-    cmd = [sys.executable, "experiments/bench_time.py", "--smoke", "--algos", "cpig", "--sections", "1,4,5"]
-    cmd += ["--scale-devices", "2"]
+    cmd = [sys.executable, "experiments/bench.py", "time", "--smoke", "--algos", "cpig"]
+    cmd += ["--sections", "1,4,5", "--scale-devices", "2"]
     env = {
         **os.environ,
         "JAX_PLATFORMS": "cpu",
@@ -28,8 +46,8 @@ def test_bench_time_smoke():
     assert "| navigation | 2 | 4 |" in proc.stdout, proc.stdout[-2000:]
 
 
-def test_bench_time_rejects_a_bad_solver_setting_before_compiling():
-    cmd = [sys.executable, "experiments/bench_time.py", "--smoke", "--solvers", "default,fast"]
+def test_time_rejects_a_bad_solver_setting_before_compiling():
+    cmd = [sys.executable, "experiments/bench.py", "time", "--smoke", "--solvers", "default,fast"]
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode != 0 and "solver 'fast'" in proc.stderr
@@ -37,12 +55,25 @@ def test_bench_time_rejects_a_bad_solver_setting_before_compiling():
 
 def test_iteration_config_carries_the_solver_and_denoising_steps():
     sys.path.insert(0, REPO)
-    from experiments.bench_time import iteration_config, parse_solver
+    from experiments.bench import iteration_config, parse_solver
 
     assert parse_solver("default") == ()
     assert parse_solver("4x2") == (("ls_iterations", 2), ("solver_iterations", 4))
+    with pytest.raises(ValueError, match="solver 'fast'"):
+        parse_solver("fast")
     config = iteration_config("halfcheetah_2x3", "cpig_dm", "4x2", 20, iters=50, smoke=True)
     assert dict(config.env_options) == {"solver_iterations": 4, "ls_iterations": 2, "episode_length": 20}
     assert config.diffusion_steps == 20 and config.batch_size == 16 and config.eval_every == 50
     nav = iteration_config("navigation", "cpig", "default", None, iters=50, smoke=False)
     assert nav.env_options == () and nav.batch_size == 256 and nav.warmup_steps == 256
+
+
+def test_every_subcommand_has_help():
+    sys.path.insert(0, REPO)
+    from experiments import bench
+
+    names = ("envs", "envs-mjx", "init", "time", "train", "census-chunk", "census-update")
+    for name in names:
+        with pytest.raises(SystemExit) as exit_:
+            bench.main([name, "--help"])
+        assert exit_.value.code == 0
