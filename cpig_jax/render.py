@@ -293,7 +293,8 @@ def render_frames(loaded: Any, episodes: Any, size: tuple[int, int] | None = Non
     if not is_mjx:  # every position of the episodes in view, at least MPE's [-1, 1] spawn box with a margin
         positions = np.concatenate([np.ravel(episodes.frames.agent_pos), np.ravel(episodes.final.agent_pos)])
         options["extent"] = max(1.5, float(np.max(np.abs(positions))) + 0.3)
-    drawer = (MuJoCoDrawer if is_mjx else MPEDrawer)(env, cfg.n_codes, **options)
+    n_codes = cfg.settings().get("n_codes", 1)  # without an intention learner every code is -1: unused
+    drawer = (MuJoCoDrawer if is_mjx else MPEDrawer)(env, n_codes, **options)
     frames = []
     try:
         for k in range(episodes.n):
