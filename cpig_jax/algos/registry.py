@@ -1,13 +1,12 @@
 """The algorithm registry: each algorithm declares everything about itself once, in its own module.
 
-An `AlgorithmSpec` names one algorithm and carries its settings (`cpig_jax.settings.Setting`: name,
-default, type, check), which of
-the settings are traced (sweepable `HParams`), its per-env-family defaults, whether it is on-policy (and
-its rollout length) and its builder. `register` collects the specs; the trainer, `Config`, the CLI and the
-policies ask the registry and know no algorithm by name. The built-in algorithms register themselves when
-`cpig_jax.algos` is imported (this module's package), so any import of the registry sees them. This module
-imports `cpig_jax.settings` only: `cpig_jax.config` imports the registry, never the other way round (the
-algorithms read `Config` as a type only), so there is no import cycle (`tests/test_imports.py`).
+An `AlgorithmSpec` names one algorithm and carries its settings (`cpig_jax.settings.Setting`: name, default,
+type, check), which of the settings are traced (sweepable `HParams`), its per-env-family defaults, whether it
+is on-policy (and its rollout length) and its builder. `register` collects the specs; the trainer, `Config`,
+the CLI and the policies ask the registry and know no algorithm by name. The built-in algorithms register
+themselves when `cpig_jax.algos` is imported (this module's package), so any import of the registry sees them.
+This module imports `cpig_jax.settings` only: `cpig_jax.config` imports the registry, never the other way
+round (the algorithms read `Config` as a type only), so there is no import cycle (`tests/test_imports.py`).
 
 Key namespace (docs/algorithms.md, "Config keys"): a key is either a shared `Config` field or a setting of one
 or more algorithms. A key declared by several algorithms (CPIG's settings by its variants, `harl_*` by HATD3
@@ -82,7 +81,7 @@ def register(spec: AlgorithmSpec) -> AlgorithmSpec:
     another algorithm's declaration of the same key."""
     if spec.name in _SPECS:
         raise ValueError(f"algorithm {spec.name!r} is already registered")
-    shared = set(SHARED_FIELD_NAMES)
+    shared = {*SHARED_FIELD_NAMES, "algo_settings"}  # Config's fields
     own = spec.setting_names
     if len(set(own)) != len(own):
         raise ValueError(f"algorithm {spec.name!r}: a setting is declared twice in {own}")
