@@ -438,7 +438,7 @@ def test_n_step_validation():
 def test_paper_config_applies_harl_family_then_task_settings(env, algo, want):
     config = validate(paper_config(env, algo=algo))
     assert {k: getattr(config, k) for k in want} == want
-    assert config.hasac_alpha_init == 1.0  # HARL: log alpha starts at 0
+    assert paper_config(env, algo="hasac").hasac_alpha_init == 1.0  # HARL: log alpha starts at 0
     assert paper_config(env, algo=algo, n_step=1).n_step == 1  # explicit changes win
 
 
