@@ -220,7 +220,15 @@ def cells(table: str, envs: list[str] | None, algos: list[str] | None) -> list[t
     unknown = sorted(set(env_list) - set(TABLE1))
     if unknown:
         raise SystemExit(f"unknown env(s) {', '.join(unknown)}; Table I envs: {', '.join(TABLE1)}")
-    return [(e, a) for e in env_list for a in (algos or for_task(e))]
+    if algos:  # in the order given (device_run puts the slow cells first), each task's own methods only
+        known = {a for e in env_list for a in for_task(e)}
+        stray = [a for a in algos if a not in known]
+        if stray:
+            raise SystemExit(
+                f"{', '.join(stray)}: not a method of the {table} table on {', '.join(env_list)}; "
+                f"its methods: {', '.join(sorted(known))}"
+            )
+    return [(e, a) for e in env_list for a in (algos or for_task(e)) if a in for_task(e)]
 
 
 @dataclasses.dataclass

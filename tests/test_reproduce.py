@@ -232,6 +232,17 @@ def test_unknown_env_is_refused_with_the_allowed_names():
         reproduce.cells("table1", ["nope"], None)
 
 
+def test_a_method_filter_keeps_each_tasks_own_methods_in_the_order_given():
+    # the exploration table's variants differ per task: the filter must not give Navigation Reacher4's
+    got = reproduce.cells("exploration", ["reacher4_2x1", "navigation"], ["cpig_nstep5", "hatd3", "cpig"])
+    assert got == [
+        ("reacher4_2x1", "cpig_nstep5"), ("reacher4_2x1", "hatd3"), ("reacher4_2x1", "cpig"),
+        ("navigation", "hatd3"), ("navigation", "cpig"),
+    ]  # fmt: skip
+    with pytest.raises(SystemExit, match="cpig_wo_cp: not a method of the table1 table.*its methods: cmae"):
+        reproduce.cells("table1", ["navigation"], ["cpig_wo_cp"])
+
+
 @pytest.mark.slow
 def test_two_cells_side_by_side_stop_on_budget_resume_and_keep_only_small_files(tmp_path, capsys):
     base = ["table1", "--envs", "navigation", "--algos", "cpig,mappo", "--seeds", "2", "--smoke"]
