@@ -1,13 +1,13 @@
 """Training results unchanged by refactoring: fixed-seed tiny runs reproduce the committed metrics.csv.
 
 tests/data/golden_metrics/<name>.csv were written by the code before the algorithm-registry redesign (commit
-9c1b1b8; see the README there). Every column but wall_time must match: text columns exactly, numbers to a
-relative 2e-3. The programs are deterministic on one machine, but XLA's CPU code depends on the host's vector
-units: on this project's AMD EPYC machine (no AVX-512, 2026-12-18) the runs differ from the files, written on
-another machine, in the last float32 digits at first and by up to 2.7e-4 relative after 2,000 training steps
-(HATD3's evaluation reward), so an exact match would test the CPU, not the code. A change of the algorithm
-moves these numbers by far more. The off-policy runs cover warm-up and learning chunks with evaluation; the
-MAPPO run covers the on-policy path.
+9c1b1b8) and rewritten when Adam moved to flat parameter vectors (see the README there). Every column but
+wall_time must match: text columns exactly, numbers to a relative 2e-3. The programs are deterministic on one
+machine, but XLA's CPU code depends on the host's vector units: on this project's AMD EPYC machine (no
+AVX-512, 2026-12-18) the runs differed from the 9c1b1b8 files, written on another machine, in the last float32
+digits at first and by up to 2.7e-4 relative after 2,000 training steps (HATD3's evaluation reward), so an
+exact match would test the CPU, not the code. A change of the algorithm moves these numbers by far more. The
+off-policy runs cover warm-up and learning chunks with evaluation; the MAPPO run covers the on-policy path.
 """
 
 import csv
