@@ -172,9 +172,9 @@ def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
         mean, _ = jax.vmap(gaussian)(learner.actor, obs)
         return jnp.tanh(mean) * action_mask  # deterministic evaluation: the mode's squashed mean
 
-    def update_critic(learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams):
-        next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
-        next_actions, next_log_prob = sample_all(learner.actor, next_obs, key)
+    def update_critic(learner: HASACLearner, batch: Batch, next_actions, next_log_prob, hp: HParams):
+        """`next_actions`, `next_log_prob`: the current policies' sample at the observations m steps ahead
+        ([n_agents, B, A], [n_agents, B]; `update` draws them)."""
         next_q = critic.apply(
             learner.critic_target, batch.nstep_global_state, jnp.swapaxes(next_actions, 0, 1)
         )
@@ -187,12 +187,11 @@ def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
         updates, opt = OPTIMIZER.update(grads, learner.critic_opt, learner.critic)
         return learner.replace(critic=jax.tree.map(jnp.add, learner.critic, updates), critic_opt=opt), loss
 
-    def update_actors(learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams):
-        """HARL's sequential soft policy updates, each followed by that agent's temperature step."""
+    def update_actors(learner: HASACLearner, batch: Batch, joint, order_key, step_key, hp: HParams):
+        """HARL's sequential soft policy updates, each followed by that agent's temperature step.
+        `joint`: [B, n_agents, A], the current policies' sample at the batch's observations."""
         obs = jnp.swapaxes(batch.obs, 0, 1)  # [n_agents, B, obs_dim]
         tx = OPTIMIZER
-        init_key, order_key, step_key = jax.random.split(key, 3)
-        joint = jnp.swapaxes(sample_all(learner.actor, obs, init_key)[0], 0, 1)  # [B, n_agents, A]
 
         def agent_step(i, agent_state, joint_actions, k):
             params, opt, log_alpha, alpha_opt = agent_state
@@ -241,8 +240,18 @@ def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
 
     def update(learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams):
         critic_key, actor_key = jax.random.split(key)
-        learner, critic_loss = update_critic(learner, batch, critic_key, hp)
-        learner, metrics = update_actors(learner, batch, actor_key, hp)
+        init_key, order_key, step_key = jax.random.split(actor_key, 3)
+        # The critic step leaves the actors as they are, so the bootstrap sample (next observations) and
+        # the sequential update's starting joint action (the batch's observations) are one batched call:
+        # a kernel each instead of two. Each half keeps its own key, so the draws are the same as apart.
+        next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
+        obs = jnp.stack([next_obs, jnp.swapaxes(batch.obs, 0, 1)])
+        actions, log_prob = jax.vmap(sample_all, in_axes=(None, 0, 0))(
+            learner.actor, obs, jnp.stack([critic_key, init_key])
+        )
+        learner, critic_loss = update_critic(learner, batch, actions[0], log_prob[0], hp)
+        joint = jnp.swapaxes(actions[1], 0, 1)  # [B, n_agents, A]
+        learner, metrics = update_actors(learner, batch, joint, order_key, step_key, hp)
         learner = learner.replace(critic_target=tree_ema(learner.critic_target, learner.critic, 1.0 - hp.tau))
         metrics.update(critic_loss=critic_loss, alpha=jnp.mean(jnp.exp(learner.log_alpha)),
                        critic_alpha=jnp.exp(learner.critic_log_alpha))  # fmt: skip

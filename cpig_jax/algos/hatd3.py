@@ -130,9 +130,9 @@ def make_hatd3(config: Config, env: MultiAgentEnv) -> Algorithm:
             actions = actions + hp.exploration_noise * jax.random.normal(key, actions.shape)
         return jnp.clip(actions, -1.0, 1.0) * action_mask
 
-    def update_critic(learner: HATD3Learner, batch: Batch, key: jax.Array, hp: HParams):
-        next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
-        next_actions = all_policies(learner.actor_target, next_obs)
+    def update_critic(learner: HATD3Learner, batch: Batch, next_actions, key: jax.Array, hp: HParams):
+        """`next_actions`: [n_agents, B, A], the target actors' actions m steps ahead (`update` computes
+        them), before the smoothing noise."""
         noise = jax.random.normal(key, next_actions.shape)
         next_actions = smoothed_target_actions(
             next_actions, noise, config.hatd3_policy_noise, config.hatd3_noise_clip
@@ -178,11 +178,14 @@ def make_hatd3(config: Config, env: MultiAgentEnv) -> Algorithm:
 
     def update(learner: HATD3Learner, batch: Batch, key: jax.Array, hp: HParams):
         noise_key, actor_key = jax.random.split(key)
-        learner, critic_loss = update_critic(learner, batch, noise_key, hp)
+        next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
         obs = jnp.swapaxes(batch.obs, 0, 1)
-        joint = jnp.swapaxes(
-            all_policies(learner.actor, obs) * action_mask[:, None], 0, 1
-        )  # [B, n_agents, A]
+        # The target actors at the next observations and the current actors at the batch's (neither changes
+        # in the critic step) in one call over the two parameter sets: one batched matmul per layer for both.
+        both = jax.tree.map(lambda a, b: jnp.stack([a, b]), learner.actor_target, learner.actor)
+        next_actions, actions = jax.vmap(all_policies)(both, jnp.stack([next_obs, obs]))
+        learner, critic_loss = update_critic(learner, batch, next_actions, noise_key, hp)
+        joint = jnp.swapaxes(actions * action_mask[:, None], 0, 1)  # [B, n_agents, A]
         q_policy = critic.apply(learner.critic, batch.global_state, joint)[0]
         due = actor_update_due(learner.step, config.hatd3_policy_delay)
         learner = jax.lax.cond(
