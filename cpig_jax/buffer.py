@@ -334,10 +334,13 @@ def sample_slots(
     The newest n_step slots are skipped (their n-step window is not written yet); once the ring has wrapped,
     so are the oldest history_len - 1 (their history slots now hold the newest data).
     """
-    env_key, back_key = jax.random.split(key)
-    col = jax.random.randint(env_key, (batch_size,), 0, spec.n_envs)
     limit = jnp.where(buf.size < spec.capacity, buf.size, buf.size - spec.history_len + 1)
-    back = jax.random.randint(back_key, (batch_size,), spec.n_step, jnp.maximum(limit, spec.n_step + 1))
+    # The env column in [0, n_envs) and the steps back in [n_step, max(limit, n_step + 1)) in ONE vmapped
+    # randint: the same numbers as drawing each with its own split key, one set of threefry kernels for both.
+    low = jnp.array([0, spec.n_step])
+    high = jnp.stack([jnp.asarray(spec.n_envs), jnp.maximum(limit, spec.n_step + 1)])
+    draw = lambda k, lo, hi: jax.random.randint(k, (batch_size,), lo, hi)
+    col, back = jax.vmap(draw)(jax.random.split(key), low, high)
     return (buf.head - 1 - back) % spec.capacity, col
 
 

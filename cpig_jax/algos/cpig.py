@@ -103,6 +103,9 @@ def make_cpig(
     encoder = intention.HistoryEncoder(code_dim=config.code_dim, hidden=config.encoder_hidden)
     decoder = intention.StateDecoder(state_dim=env.state_dim, hidden=tuple(config.decoder_hidden))
     over_agents = lambda f, *axes: jax.vmap(f, in_axes=axes or 0)
+    # Each of `keys` split into n, in one vmapped call: the same keys as splitting them one by one, one
+    # threefry kernel instead of one per key.
+    split_each = lambda keys, n: jax.vmap(lambda k: jax.random.split(k, n))(keys)
     tx = adam(config.grad_clip)  # one clipped Adam: actors (per agent), critics, intention learner
 
     def init(key: jax.Array, hp: HParams) -> CPIGLearner:
@@ -234,7 +237,7 @@ def make_cpig(
         sample_key, ref_key = jax.random.split(key)
         obs = jnp.swapaxes(batch.obs, 0, 1)  # [n_agents, B, obs_dim]
         own_actions = jnp.swapaxes(batch.actions, 0, 1)  # [n_agents, B, A]
-        sample_keys, ref_keys = jax.random.split(sample_key, n_agents), jax.random.split(ref_key, n_agents)
+        sample_keys, ref_keys = split_each(jnp.stack([sample_key, ref_key]), n_agents)
 
         def loss_fn(actor):
             new = over_agents(policy.sample)(actor, obs, psi, masks, sample_keys) * action_mask[:, None]
@@ -270,12 +273,12 @@ def make_cpig(
         }
         return learner, metrics
 
-    def update_critics(learner: CPIGLearner, batch: Batch, psi_next, masks, key: jax.Array, hp: HParams):
+    def update_critics(learner: CPIGLearner, batch: Batch, psi_next, masks, keys: jax.Array, hp: HParams):
         """Eq. 7 with clipped double-Q, n-step (module docstring): the bootstrap actions come from the EMA
         policies at the observations m steps ahead, `psi_next` the intentions of those histories. With
-        n_step = 1 the n-step fields are r, gamma (1 - terminal), s' and o', so this is eq. 7 itself."""
+        n_step = 1 the n-step fields are r, gamma (1 - terminal), s' and o', so this is eq. 7 itself.
+        `keys`: one per agent, for the bootstrap actions."""
         next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
-        keys = jax.random.split(key, n_agents)
         next_actions = over_agents(policy.sample)(learner.actor_ema, next_obs, psi_next, masks, keys)
         next_actions = jnp.swapaxes(next_actions * action_mask[:, None], 0, 1)  # [B, n_agents, A]
         next_q = critic.apply(learner.critic_target, batch.nstep_global_state, next_actions)
@@ -295,7 +298,7 @@ def make_cpig(
         }
 
     def bootstrapped_returns(
-        learner: CPIGLearner, batch: Batch, psi_tail, masks, key: jax.Array, hp: HParams
+        learner: CPIGLearner, batch: Batch, psi_tail, masks, keys: jax.Array, hp: HParams
     ):
         """R + gamma^k min_i Q_target_i(s_T, u_T) where the episode hit its time limit at T = t + k.
 
@@ -303,13 +306,12 @@ def make_cpig(
         R >= Q would hold for nearly every old sample of a time-limited task (a choice; see README).
         It is the critic target's bootstrap (EMA policies, min over the target critics) with m = the steps
         to the episode's end rather than n_step, so R and Q compare like with like at any n_step.
+        `keys`: one per agent, for the tail actions.
         """
         if not config.reference_bootstrap:
             return batch.returns_to_go
         tail_obs = jnp.swapaxes(batch.tail_obs_history[..., -1, :], 0, 1)
-        tail_actions = over_agents(policy.sample)(
-            learner.actor_ema, tail_obs, psi_tail, masks, jax.random.split(key, n_agents)
-        )
+        tail_actions = over_agents(policy.sample)(learner.actor_ema, tail_obs, psi_tail, masks, keys)
         tail_actions = jnp.swapaxes(tail_actions * action_mask[:, None], 0, 1)
         tail_q = jnp.min(critic.apply(learner.critic_target, batch.tail_global_state, tail_actions), axis=0)
         tail = jnp.where(batch.tail_truncated, hp.gamma**batch.steps_to_tail * tail_q, 0.0)
@@ -343,6 +345,7 @@ def make_cpig(
 
     def update(learner: CPIGLearner, batch: Batch, key: jax.Array, hp: HParams):
         code_key, mask_key, actor_key, critic_key, tail_key = jax.random.split(key, 5)
+        critic_keys, tail_keys = split_each(jnp.stack([critic_key, tail_key]), n_agents)
         metrics = {}
         if use_intention:
             learner, metrics = update_intention(learner, batch, hp, code_key)
@@ -353,11 +356,11 @@ def make_cpig(
         masks = guidance_masks(mask_key, hp, (3, n_agents, batch.reward.shape[0]))
         reference_returns = batch.returns_to_go
         if use_reference:
-            reference_returns = bootstrapped_returns(learner, batch, psi_tail, masks[2], tail_key, hp)
+            reference_returns = bootstrapped_returns(learner, batch, psi_tail, masks[2], tail_keys, hp)
         learner, actor_metrics = update_actors(
             learner, batch, reference_returns, psi, masks[0], actor_key, hp
         )
-        learner, critic_metrics = update_critics(learner, batch, psi_next, masks[1], critic_key, hp)
+        learner, critic_metrics = update_critics(learner, batch, psi_next, masks[1], critic_keys, hp)
         return learner, {**metrics, **actor_metrics, **critic_metrics}
 
     return Algorithm(
