@@ -40,6 +40,7 @@ class Job:
     name: str
     argv: tuple[str, ...]
     budgeted: bool = False  # takes --budget-s (reproduce.py)
+    env: tuple[tuple[str, str], ...] = ()  # extra environment variables of this job (e.g. XLA_FLAGS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,11 +48,22 @@ class Preset:
     description: str
     jobs: tuple[Job, ...]
     results: tuple[str, ...] = ()  # folders (relative to the repository) packed into results.tgz
+    sequential: bool = False  # one job after the other (timings that must not share the card)
 
 
 def reproduce_job(name: str, *args: str) -> Job:
     return Job(name, (*REPRODUCE, *args, *NO_MD), budgeted=True)
 
+
+# XLA_FLAGS variants of the `speed-flags` preset (None: the image's defaults). XLA's GPU command buffers
+# (CUDA graphs) cover fusions and library calls by default; WHILE and CONDITIONAL put whole loops (the
+# training chunk's scans) into graphs too, where the driver supports conditional nodes.
+COMMAND_BUFFER_ALL = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+XLA_VARIANTS: dict[str, str | None] = {
+    "default": None,
+    "no-command-buffers": "--xla_gpu_enable_command_buffer=",
+    "command-buffers-loops": f"--xla_gpu_enable_command_buffer={COMMAND_BUFFER_ALL}",
+}
 
 PRESETS: dict[str, Preset] = {
     "table1-cpu-mpe": Preset(
@@ -113,6 +125,30 @@ PRESETS: dict[str, Preset] = {
             ),
         ),
     ),
+    "speed-flags": Preset(
+        "XLA GPU options against the real loop's iteration (bench.py train: CPIG and HATD3 on dense "
+        "Navigation, 10 envs x 10 updates per iteration, 1 and 5 seeds), one job after the other: the "
+        "default, command buffers off, command buffers over while loops and conditionals too; then a "
+        "profile of the 5-seed chunk (experiments/profile_chunk.py)",
+        tuple(
+            Job(
+                f"train-{name}",
+                (PY, "experiments/bench.py", "train", "--env", "navigation", "--algos", "cpig,hatd3",
+                 "--seeds", "1,5", "--n-envs", "10", "--updates-per-step", "10", "--iters", "20",
+                 "--repeats", "3", "--out", f"{{out}}/train-{name}.md"),
+                env=(("XLA_FLAGS", flags),) if flags is not None else (),
+            )
+            for name, flags in XLA_VARIANTS.items()
+        )
+        + (
+            Job(
+                "profile",
+                (PY, "experiments/profile_chunk.py", "--env", "navigation", "--algo", "cpig", "--seeds", "5",
+                 "--n-envs", "10", "--updates-per-step", "10", "--iters", "20", "--top", "40"),
+            ),
+        ),
+        sequential=True,
+    ),
 }  # fmt: skip
 
 
@@ -139,7 +175,7 @@ def run_jobs(preset: Preset, env: dict, out: Path, budget_s: float) -> list[tupl
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     deadline = time.monotonic() + budget_s
-    procs = []
+    procs, results = [], []
     for job in preset.jobs:
         argv = [a.replace("{out}", str(out)) for a in job.argv]
         if job.budgeted:
@@ -148,23 +184,35 @@ def run_jobs(preset: Preset, env: dict, out: Path, budget_s: float) -> list[tupl
         handle = log.open("w")
         handle.write("$ " + " ".join(argv) + "\n")
         handle.flush()
-        proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=handle, stderr=subprocess.STDOUT)
+        job_env = {**env, **dict(job.env)}
+        if job.env:
+            handle.write("".join(f"# {k}={v}\n" for k, v in job.env))
+            handle.flush()
+        proc = subprocess.Popen(argv, cwd=REPO, env=job_env, stdout=handle, stderr=subprocess.STDOUT)
         procs.append((job, proc, time.monotonic(), log, handle))
-    results = []
+        if preset.sequential:
+            results.append(wait_job(*procs.pop(), deadline))
+            if time.monotonic() > deadline:
+                break
     for job, proc, t0, log, handle in procs:
-        remaining = deadline + 20.0 - time.monotonic()  # reproduce.py stops its own cells at the budget
-        try:
-            rc = proc.wait(timeout=max(remaining, 1.0))
-        except subprocess.TimeoutExpired:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                rc = proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                rc = proc.wait()
-        handle.close()
-        results.append((job, rc, time.monotonic() - t0, log))
+        results.append(wait_job(job, proc, t0, log, handle, deadline))
     return results
+
+
+def wait_job(job: Job, proc, t0: float, log: Path, handle, deadline: float) -> tuple[Job, int, float, Path]:
+    """Wait for one job until the budget's deadline (+20 s), then SIGTERM, then SIGKILL."""
+    remaining = deadline + 20.0 - time.monotonic()  # reproduce.py stops its own cells at the budget
+    try:
+        rc = proc.wait(timeout=max(remaining, 1.0))
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            rc = proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            rc = proc.wait()
+    handle.close()
+    return job, rc, time.monotonic() - t0, log
 
 
 def pack(preset: Preset, out: Path) -> Path | None:
