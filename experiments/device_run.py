@@ -126,14 +126,14 @@ PRESETS: dict[str, Preset] = {
         ),
     ),
     "speed-flags": Preset(
-        "XLA GPU options against the real loop's iteration (bench.py train: CPIG and HATD3 on dense "
+        "XLA GPU options against the real loop's iteration (bench.py train: CPIG on dense "
         "Navigation, 10 envs x 10 updates per iteration, 1 and 5 seeds), one job after the other: the "
         "default, command buffers off, command buffers over while loops and conditionals too; then a "
         "profile of the 5-seed chunk (experiments/profile_chunk.py)",
         tuple(
             Job(
                 f"train-{name}",
-                (PY, "experiments/bench.py", "train", "--env", "navigation", "--algos", "cpig,hatd3",
+                (PY, "experiments/bench.py", "train", "--env", "navigation", "--algos", "cpig",
                  "--seeds", "1,5", "--n-envs", "10", "--updates-per-step", "10", "--iters", "20",
                  "--repeats", "3", "--out", f"{{out}}/train-{name}.md"),
                 env=(("XLA_FLAGS", flags),) if flags is not None else (),
