@@ -123,9 +123,14 @@ def chunk_rows(
 
 
 def _format(value: Any) -> str:
+    """A cell of metrics.csv: integers as they are; a float that float32 holds exactly (every metric: they
+    come from float32 arrays) as float32's shortest round-trip digits (`np.float32(text)` gives the value
+    back bit for bit, at about half the characters of float64's repr); any other float as float64's repr."""
     if isinstance(value, bool | int | np.integer):
         return str(int(value))
-    return repr(float(value))
+    value = float(value)
+    single = np.float32(value)
+    return str(single) if np.isfinite(single) and float(single) == value else repr(value)
 
 
 def format_rows(rows: list[dict[str, Any]], header: list[str], with_header: bool) -> str:
