@@ -539,3 +539,24 @@ def test_stop_signals_record_the_first_signal_and_restore_the_handlers():
         assert stop.signum == signal.SIGTERM
         assert signal.getsignal(signal.SIGTERM) == before  # a second signal gets the default behaviour
     assert signal.getsignal(signal.SIGTERM) == before and 128 + stop.signum == 143
+
+
+def test_metrics_csv_cells_keep_float32_values_exactly_in_fewer_digits(tmp_path):
+    """metrics.csv writes float32 metrics as float32's shortest round-trip digits: a cell parsed back and
+    cast to float32 has the same bits, in fewer characters than float64's repr; other floats (wall_time)
+    keep float64's repr, NaN stays NaN."""
+    rng = np.random.default_rng(0)
+    values = (rng.normal(size=200) * 10.0 ** rng.integers(-8, 8, size=200)).astype(np.float32)
+    rows = [
+        {"step": 10 * i, "seed": 0, "wall_time": 1.0 / 3.0 + i, "m": float(v)} for i, v in enumerate(values)
+    ]
+    rows.append({"step": 9999, "seed": 0, "wall_time": 2.0, "m": float("nan")})
+    path = tmp_path / "metrics.csv"
+    outputs.MetricsCSV(path, ["step", "seed", "wall_time", "m"]).append(rows)
+    _, back = outputs.read_rows(path)
+    got = np.array([r["m"] for r in back[:-1]], dtype=np.float32)
+    np.testing.assert_array_equal(got.view(np.uint32), values.view(np.uint32))
+    assert np.isnan(back[-1]["m"])
+    assert [r["wall_time"] for r in back] == [r["wall_time"] for r in rows]
+    cells = [line.split(",")[3] for line in path.read_text().splitlines()[1:-1]]
+    assert sum(map(len, cells)) < 0.7 * sum(len(repr(r["m"])) for r in rows[:-1])
