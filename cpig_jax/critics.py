@@ -24,6 +24,13 @@ class TwinCritic(NamedTuple):
         x = critic_input(state, joint_action)
         return jax.vmap(lambda p: self.net.apply(p, x)[..., 0])(params)
 
+    def apply_first(self, params, state: jax.Array, joint_action: jax.Array) -> jax.Array:
+        """Q_beta1 alone [...]: what `apply(...)[0]` gives, without evaluating (and differentiating
+        through) the second critic. XLA does not drop the unused critic of `apply(...)[0]` (a GPU profile
+        showed both critics' matmuls), so an actor loss that reads only Q_beta1 calls this."""
+        first = jax.tree.map(lambda leaf: leaf[0], params)
+        return self.net.apply(first, critic_input(state, joint_action))[..., 0]
+
 
 def critic_input(state: jax.Array, joint_action: jax.Array) -> jax.Array:
     flat = joint_action.reshape(joint_action.shape[:-2] + (-1,))

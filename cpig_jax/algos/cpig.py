@@ -246,7 +246,8 @@ def make_cpig(
 
         def loss_fn(actor):
             new = over_agents(policy.sample)(actor, obs, psi, masks, sample_keys) * action_mask[:, None]
-            q_new = critic.apply(learner.critic, batch.global_state[None], joint_with(batch.actions, new))[0]
+            joint = joint_with(batch.actions, new)
+            q_new = critic.apply_first(learner.critic, batch.global_state[None], joint)
             pi_loss = jax.vmap(losses.policy_loss, in_axes=(0, None, None))(
                 q_new, config.q_normalize, config.q_norm_floor
             )  # [n_agents]

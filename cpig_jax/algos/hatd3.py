@@ -160,8 +160,8 @@ def make_hatd3(config: Config, env: MultiAgentEnv) -> Algorithm:
 
             def loss_fn(p):
                 own = policy(p, obs[i]) * action_mask[i]
-                q = critic.apply(learner.critic, batch.global_state, joint_actions.at[:, i].set(own))
-                return deterministic_actor_loss(q[0])
+                q = critic.apply_first(learner.critic, batch.global_state, joint_actions.at[:, i].set(own))
+                return deterministic_actor_loss(q)
 
             grads = jax.grad(loss_fn)(params)
             updates, opt = tx.update(grads, opt, params)
@@ -190,7 +190,7 @@ def make_hatd3(config: Config, env: MultiAgentEnv) -> Algorithm:
         next_actions, actions = jax.vmap(all_policies)(both, jnp.stack([next_obs, obs]))
         learner, critic_loss = update_critic(learner, batch, next_actions, noise_key, hp)
         joint = jnp.swapaxes(actions * action_mask[:, None], 0, 1)  # [B, n_agents, A]
-        q_policy = critic.apply(learner.critic, batch.global_state, joint)[0]
+        q_policy = critic.apply_first(learner.critic, batch.global_state, joint)
         due = actor_update_due(learner.step, config.hatd3_policy_delay)
         learner = jax.lax.cond(
             due, lambda lr: update_actors(lr, batch, joint, actor_key, hp), lambda lr: lr, learner
