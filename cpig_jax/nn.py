@@ -11,9 +11,24 @@ import jax.numpy as jnp
 import numpy as np
 
 
+@jax.custom_jvp
 def mish(x: jax.Array) -> jax.Array:
-    """Mish activation, x * tanh(softplus(x)) (the activation of CPQL's and CPIG's policy MLP)."""
+    """Mish activation, x * tanh(softplus(x)) (the activation of CPQL's and CPIG's policy MLP).
+
+    Its derivative is given by hand (`_mish_jvp`) so that reverse mode keeps one tensor per activation, the
+    derivative, instead of autodiff's intermediates of softplus and tanh: in the 5-seed CPIG update the
+    elementwise kernels move the [seeds, agents, batch, 256] activations through memory several times each
+    (GPU profile, BENCHMARKS.md). The value is the same expression; the derivative is the exact one."""
     return x * jnp.tanh(jax.nn.softplus(x))
+
+
+@mish.defjvp
+def _mish_jvp(primals, tangents):
+    # d/dx x tanh(sp(x)) = tanh(sp(x)) + x sech^2(sp(x)) sp'(x), with sp' = sigmoid and sech^2 = 1 - tanh^2
+    (x,), (t,) = primals, tangents
+    tanh_sp = jnp.tanh(jax.nn.softplus(x))
+    slope = tanh_sp + x * jax.nn.sigmoid(x) * (1.0 - tanh_sp * tanh_sp)
+    return x * tanh_sp, slope * t
 
 
 def _exact_gelu(x: jax.Array) -> jax.Array:

@@ -1,0 +1,60 @@
+"""The network blocks' hand-written parts: Mish's derivative and the first critic of the twin pair alone."""
+
+from __future__ import annotations
+
+import io
+from contextlib import redirect_stdout
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.ad_checkpoint import print_saved_residuals
+
+from cpig_jax.critics import make_twin_critic
+from cpig_jax.nn import mish
+
+
+def autodiff_mish(x):
+    return x * jnp.tanh(jax.nn.softplus(x))
+
+
+def test_mish_derivative_is_autodiffs_in_float64():
+    x = np.linspace(-40.0, 40.0, 4001)
+    with jax.enable_x64():
+        got = jax.vmap(jax.grad(mish))(jnp.asarray(x, jnp.float64))
+        want = jax.vmap(jax.grad(autodiff_mish))(jnp.asarray(x, jnp.float64))
+        xs = jnp.asarray(x, jnp.float64)
+        np.testing.assert_allclose(np.asarray(mish(xs)), np.asarray(autodiff_mish(xs)))
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+        # by hand at 0: tanh(log 2) = 3/5, so the slope is 0.6 and the value 0
+        assert abs(float(jax.grad(mish)(0.0)) - 0.6) < 1e-15
+        # second order still differentiates (the jvp rule is written in jax ops)
+        np.testing.assert_allclose(jax.grad(jax.grad(mish))(0.3), jax.grad(jax.grad(autodiff_mish))(0.3))
+
+
+def saved_residuals(f, *args) -> list[str]:
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        print_saved_residuals(f, *args)
+    return [line for line in buf.getvalue().splitlines() if "from a constant" not in line]
+
+
+def test_mish_keeps_one_tensor_for_reverse_mode_where_autodiff_keeps_five():
+    x, w = jnp.ones((4, 8)), jnp.ones((8, 8))
+    ours = saved_residuals(lambda w: jnp.sum(mish(x @ w)), w)
+    theirs = saved_residuals(lambda w: jnp.sum(autodiff_mish(x @ w)), w)
+    assert len(ours) == 1 and len(theirs) >= 4, (ours, theirs)
+
+
+def test_apply_first_is_the_first_critic_with_its_action_gradient():
+    critic = make_twin_critic((16, 16))
+    key = jax.random.key(3)
+    state = jax.random.normal(key, (7, 5))
+    actions = jax.random.uniform(jax.random.key(4), (7, 3, 2), minval=-1.0, maxval=1.0)
+    params = critic.init(jax.random.key(5), state, actions)
+    both = critic.apply(params, state, actions)
+    assert both.shape == (2, 7) and not np.allclose(both[0], both[1])  # two different critics
+    np.testing.assert_allclose(critic.apply_first(params, state, actions), both[0], rtol=1e-6, atol=1e-6)
+    g_first = jax.grad(lambda a: jnp.sum(critic.apply_first(params, state, a)))(actions)
+    g_both = jax.grad(lambda a: jnp.sum(critic.apply(params, state, a)[0]))(actions)
+    np.testing.assert_allclose(g_first, g_both, rtol=1e-5, atol=1e-6)
