@@ -1002,6 +1002,11 @@ def count_ops(hlo_text: str) -> dict[str, int]:
 
 def update_hlo(env_name: str, algo_name: str, n_seeds: int = 1) -> str:
     """Compiled HLO text of one `algo.update` (vmapped over `n_seeds`) at `time`'s section-1 config."""
+    return compiled_update(env_name, algo_name, n_seeds).as_text()
+
+
+def compiled_update(env_name: str, algo_name: str, n_seeds: int = 1):
+    """The compiled `jax.jit(jax.vmap(algo.update))` over `n_seeds` at `time`'s section-1 config."""
     from cpig_jax.buffer import make_replay_buffer
     from cpig_jax.trainer import latent_shapes
 
@@ -1021,21 +1026,35 @@ def update_hlo(env_name: str, algo_name: str, n_seeds: int = 1) -> str:
     stack = lambda tree: jax.tree.map(lambda x: jax.ShapeDtypeStruct((n_seeds, *x.shape), x.dtype), tree)
     update = jax.vmap(algo.update)
     lowered = jax.jit(update).lower(stack(learner), stack(batch), keys, stack(jax.eval_shape(lambda: hp)))
-    return lowered.compile().as_text()
+    return lowered.compile()
+
+
+def cost_columns(compiled) -> dict[str, float]:
+    """XLA's own cost model of a compiled program (`cost_analysis()`): GFLOP and MB of memory traffic.
+    With several seeds vmapped the GPU iteration is busy running kernels, not waiting on launches (the
+    profile in BENCHMARKS.md), so arithmetic and bytes matter beside the kernel count."""
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list | tuple) else cost
+    return {
+        "GFLOP": round(float(cost.get("flops", 0.0)) / 1e9, 2),
+        "MB accessed": round(float(cost.get("bytes accessed", 0.0)) / 2**20, 1),
+    }
 
 
 def run_census_update(args: argparse.Namespace) -> list[dict]:
     """Launch-count proxy of one learner update: ops in the compiled HLO of `jax.jit(algo.update)`.
 
-    On a GPU the CPIG update is bound by kernel count and launch latency, not arithmetic (BENCHMARKS.md),
-    so the number of fusions, matmuls (dot / cuBLAS custom calls) and loops XLA leaves in one update's
-    compiled program is a device-free proxy for its cost: fewer kernels per update, fewer launches. Built
-    with the paper's sizes (batch 256, `time`'s section-1 config) on whatever backend JAX has, CPU
-    included."""
+    With one seed the GPU update is bound by kernel count and launch latency, so the number of fusions,
+    matmuls (dot / cuBLAS custom calls) and loops XLA leaves in one update's compiled program is a
+    device-free proxy for its cost: fewer kernels, fewer launches. With five seeds vmapped the card is busy
+    running kernels for the whole iteration (GPU profile, BENCHMARKS.md), so XLA's cost model of the same
+    program (GFLOP, MB accessed: `cost_columns`) is the second proxy. Built with the paper's sizes (batch
+    256, `time`'s section-1 config) on whatever backend JAX has, CPU included."""
     rows, lines = [], []
     for env_name in args.envs:
         for algo_name in args.algos:
-            counts = count_ops(update_hlo(env_name, algo_name, args.seeds))
+            compiled = compiled_update(env_name, algo_name, args.seeds)
+            counts = {**count_ops(compiled.as_text()), **cost_columns(compiled)}
             rows.append({"env": env_name, "algo": algo_name, "seeds": args.seeds, **counts})
             print(f"[census] {env_name} {algo_name}: {counts}", file=sys.stderr, flush=True)
             if not lines:
