@@ -47,3 +47,57 @@ def test_unknown_preset_and_bad_budget_are_refused():
     assert bad.returncode == 2 and "invalid choice: 'nope'" in bad.stderr
     bad = subprocess.run([*run, "smoke", "--budget-s", "0"], cwd=REPO, capture_output=True, text=True)
     assert bad.returncode == 2 and "--budget-s=0.0: must be > 0" in bad.stderr
+
+
+def test_algos_replace_the_reproduction_jobs_methods_and_isolated_jobs_write_outside_the_repo(tmp_path):
+    preset = device_run.with_algos(device_run.PRESETS["table1-cpu-mpe"], "cmae,cpig")
+    for job in preset.jobs:
+        assert job.argv.count("--algos") == 1 and job.argv[job.argv.index("--algos") + 1] == "cmae,cpig"
+    moved = device_run.isolated(preset, tmp_path / "run")
+    cells = tmp_path / "run" / "cells" / "reproduce_cpu"
+    for job in moved.jobs:
+        assert job.argv[-2:] == ("--out", str(cells))
+    # the committed cells were copied, so that the reproduction skips them there as in the repository
+    assert (cells / "table1" / "navigation-sparse-cpig" / "metrics.csv").exists()
+
+
+def test_detached_smoke_run_outlives_its_command_and_is_collected(tmp_path):
+    run_dir, out = tmp_path / "run", tmp_path / "out"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    start = [sys.executable, "experiments/device_run.py", "smoke", "--detach", "--budget-s", "400"]
+    start += ["--run-dir", str(run_dir), "--wheels", str(tmp_path / "no_wheels")]
+    started = subprocess.run(start, cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+    assert started.returncode == 0 and "detached: pid" in started.stdout, started.stdout + started.stderr
+    again = subprocess.run(start, cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+    assert again.returncode != 0 and "unfinished run" in again.stderr  # one run per folder
+    collect = [sys.executable, "experiments/device_run.py", "--collect", str(run_dir), "--out", str(out)]
+    done = subprocess.run([*collect, "--wait-s", "500"], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr + (run_dir / "driver.log").read_text()
+    assert "| cells | 0 |" in done.stdout and (out / "summary.md").exists()
+    with tarfile.open(out / "results.tgz") as tar:
+        assert "cells/table1/navigation-sparse-hatd3/metrics.csv" in tar.getnames()
+    with tarfile.open(out / "logs.tgz") as tar:
+        assert "logs/run.log" in tar.getnames()
+    missing = subprocess.run([*collect[:3], str(tmp_path / "none")], cwd=REPO, capture_output=True, text=True)
+    assert missing.returncode != 0 and "no detached run" in missing.stderr
+
+
+def test_collect_of_a_run_still_going_packs_only_its_own_new_files(tmp_path):
+    run_dir, out = tmp_path / "run", tmp_path / "out"
+    (run_dir / "logs").mkdir(parents=True)
+    (run_dir / "cells" / "reproduce" / "table1" / "old").mkdir(parents=True)
+    committed = run_dir / "cells" / "reproduce" / "table1" / "old" / "metrics.csv"
+    committed.write_text("a copy of a committed cell\n")
+    os.utime(committed, (1.0e9, 1.0e9))  # older than the run
+    (run_dir / "driver.log").write_text("$ ...\n")
+    new = run_dir / "cells" / "reproduce" / "table1" / "new"
+    (new / "checkpoints").mkdir(parents=True)
+    (new / "metrics.csv").write_text("step,seed\n")
+    (new / "checkpoints" / "state").write_text("big")
+    (run_dir / "logs" / "navigation.log").write_text("[fresh] navigation-sparse-cmae\n")
+    assert device_run.collect(run_dir, out, wait_s=0.0) == 3
+    with tarfile.open(out / "results_partial.tgz") as tar:
+        names = tar.getnames()
+    assert "cells/reproduce/table1/new/metrics.csv" in names
+    assert not any(n.endswith("old/metrics.csv") or "checkpoints" in n for n in names)
+    assert (out / "driver.log").exists() and (out / "logs.tgz").exists() and not (out / "summary.md").exists()
