@@ -153,6 +153,9 @@ class HandCritic(NamedTuple):
         q = -jnp.sum((joint_action - self.target) ** 2, axis=(-2, -1))
         return jnp.stack([q, q + 1.0])
 
+    def apply_first(self, params, state, joint_action):
+        return self.apply(params, state, joint_action)[0]
+
 
 def test_evaluation_executes_the_candidate_the_critic_prefers():
     """Toy-sized navigation, w/o-IG (psi empty) so the candidates can be rebuilt here from the same keys:
@@ -246,6 +249,9 @@ class StateCritic(NamedTuple):
         lead = jnp.broadcast_shapes(state.shape[:-1], joint_action.shape[:-2])
         x0 = jnp.broadcast_to(state[..., 0], lead)
         return jnp.stack([self.w[0] * x0, self.w[1] * x0])
+
+    def apply_first(self, params, state, joint_action):
+        return self.apply(params, state, joint_action)[0]
 
 
 def sparse_toy_batches(n_step: int):
