@@ -286,11 +286,62 @@ def reconstruction_reference_loss(
     """
     if weighting not in WEIGHTINGS:
         raise ValueError(f"weighting={weighting!r} is not supported; allowed: {WEIGHTINGS}")
+    noisy, tau = reconstruction_inputs(actions, key, schedule)
+    denoised = consistency_fn(net, params, obs, noisy, psi, guide_mask, tau, schedule, clip=False)
+    return reconstruction_error(denoised, actions, tau, weighting, schedule)
+
+
+def reconstruction_inputs(
+    actions: jax.Array, key: jax.Array, schedule: ConsistencySchedule
+) -> tuple[jax.Array, jax.Array]:
+    """(u + k_n z, k_n) of the reconstruction form, n ~ U{2..M} and z ~ N(0, I) per sample."""
     index_key, noise_key = jax.random.split(key)
     boundaries = karras_boundaries(schedule)
-    tau = boundaries[jax.random.randint(index_key, obs.shape[:-1], 1, schedule.n_boundaries)]
+    tau = boundaries[jax.random.randint(index_key, actions.shape[:-1], 1, schedule.n_boundaries)]
     noise = jax.random.normal(noise_key, actions.shape, actions.dtype)
-    noisy = actions + tau[..., None] * noise
-    denoised = consistency_fn(net, params, obs, noisy, psi, guide_mask, tau, schedule, clip=False)
+    return actions + tau[..., None] * noise, tau
+
+
+def reconstruction_error(denoised, actions, tau, weighting: str, schedule: ConsistencySchedule) -> jax.Array:
+    """lambda(k_n) * mean over action dims of (denoised - u)^2: the reconstruction form's per-sample loss."""
     sq_err = jnp.mean((denoised - actions) ** 2, axis=-1)
     return reference_weighting(tau, weighting, schedule.sigma_data) * sq_err
+
+
+def sample_and_reconstruction_loss(
+    net: ConsistencyNet,
+    params: dict,
+    obs: jax.Array,
+    actions: jax.Array,
+    psi: jax.Array,
+    guide_mask: jax.Array,
+    sample_key: jax.Array,
+    ref_key: jax.Array,
+    schedule: ConsistencySchedule,
+    weighting: str = "uniform",
+) -> tuple[jax.Array, jax.Array]:
+    """`sample_actions(..., sample_key)` (one step) and `reconstruction_reference_loss(..., ref_key)` on the
+    same observations, with the same random draws, through ONE call of F_theta on the two batches stacked:
+    the same numbers per sample, but each layer's weight gradient comes from one matmul over both batches
+    instead of two matmuls and their sum (the actor update's largest elementwise kernels on the GPU)."""
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting={weighting!r} is not supported; allowed: {WEIGHTINGS}")
+    (tau_t,) = sampling_taus(schedule, 1)
+    shape = obs.shape[:-1] + (net.act_dim,)
+    u_t = tau_t * jax.random.normal(jax.random.split(sample_key, 1)[0], shape, obs.dtype)
+    noisy, tau = reconstruction_inputs(actions, ref_key, schedule)
+    batch = obs.shape[:-1]
+    twice = lambda x: jnp.concatenate([x, x])  # the two batches stacked on the first batch axis
+    out = consistency_fn(
+        net,
+        params,
+        twice(obs),
+        jnp.concatenate([u_t, noisy]),
+        twice(jnp.broadcast_to(psi, batch + psi.shape[-1:])),
+        twice(jnp.broadcast_to(jnp.asarray(guide_mask, obs.dtype), batch)),
+        jnp.concatenate([jnp.full(batch, tau_t, obs.dtype), tau.astype(obs.dtype)]),
+        schedule,
+        clip=False,
+    )
+    action, denoised = jnp.clip(out[: batch[0]], -1.0, 1.0), out[batch[0] :]
+    return action, reconstruction_error(denoised, actions, tau, weighting, schedule)

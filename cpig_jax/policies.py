@@ -29,6 +29,21 @@ class PolicyModel(NamedTuple):
     sample: Callable
     reference_loss: Callable
     stochastic: bool = True  # False: `sample` ignores its key, so candidate actions would all be equal
+    # Optional: (params, ema_params, obs, actions, psi, mask, sample_key, ref_key) ->
+    # (sample(..., sample_key), reference_loss(..., ref_key)) in one network call; without it,
+    # `sample_and_reference_loss` calls the two.
+    fused: Callable | None = None
+
+
+def sample_and_reference_loss(
+    policy: PolicyModel, params, ema_params, obs, actions, psi, mask, sample_key, ref_key
+):
+    """The policy's actions on (obs, psi, mask) and its per-sample reference loss toward `actions`: what
+    `sample` and `reference_loss` give with these keys, in the policy's one-call form where it has one."""
+    if policy.fused is not None:
+        return policy.fused(params, ema_params, obs, actions, psi, mask, sample_key, ref_key)
+    action = policy.sample(params, obs, psi, mask, sample_key)
+    return action, policy.reference_loss(params, ema_params, obs, actions, psi, mask, ref_key)
 
 
 def consistency_policy(config: Config, act_dim: int) -> PolicyModel:
@@ -70,7 +85,15 @@ def consistency_policy(config: Config, act_dim: int) -> PolicyModel:
             net, params, ema_params, obs, actions, psi, mask, key, schedule, weighting=config.ref_weighting
         )
 
-    return PolicyModel(init, sample, reference_loss)
+    def fused(params, ema_params, obs, actions, psi, mask, sample_key, ref_key):
+        del ema_params  # the reconstruction form has no EMA target
+        keys = (sample_key, ref_key)
+        return consistency.sample_and_reconstruction_loss(
+            net, params, obs, actions, psi, mask, *keys, schedule, weighting=config.ref_weighting
+        )
+
+    one_call = config.ref_loss == "reconstruction" and config.sample_steps == 1
+    return PolicyModel(init, sample, reference_loss, fused=fused if one_call else None)
 
 
 class DeterministicNet(nn.Module):

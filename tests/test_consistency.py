@@ -14,6 +14,7 @@ from cpig_jax.consistency import (
     reconstruction_reference_loss,
     reference_loss,
     sample_actions,
+    sample_and_reconstruction_loss,
     sampling_taus,
     scalings,
 )
@@ -275,3 +276,33 @@ def test_reference_loss_moves_the_executed_one_step_actions():
     assert recon < 0.25
     assert consistency > 0.55  # documents why the consistency form is not the default
     assert Config().ref_loss == "reconstruction"
+
+
+@pytest.mark.parametrize("weighting", ["uniform", "karras"])
+def test_one_call_sample_and_reconstruction_loss_equal_the_two_calls(weighting):
+    """The actor update's one network call over the stacked batches gives the actions, the per-sample
+    reference loss and their parameter gradients of `sample_actions` and `reconstruction_reference_loss`
+    with the same keys (a mask of zeros and ones, as the intention mask draws them)."""
+    params = _params()
+    obs, psi, actions, _ = _inputs(seed=4)
+    mask = (jnp.arange(BATCH) % 3 > 0).astype(jnp.float32)
+    sample_key, ref_key = jax.random.key(11), jax.random.key(12)
+    weights = jnp.linspace(0.5, 1.5, BATCH)
+
+    def separate(p):
+        action = sample_actions(NET, p, obs, psi, mask, sample_key, SCHEDULE)
+        loss = reconstruction_reference_loss(NET, p, obs, actions, psi, mask, ref_key, SCHEDULE, weighting)
+        return action, loss
+
+    def fused(p):
+        keys = (sample_key, ref_key)
+        return sample_and_reconstruction_loss(NET, p, obs, actions, psi, mask, *keys, SCHEDULE, weighting)
+
+    (a1, l1), (a2, l2) = jax.jit(separate)(params), jax.jit(fused)(params)
+    np.testing.assert_allclose(a2, a1, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(l2, l1, rtol=1e-5, atol=1e-7)
+    assert float(jnp.std(l1)) > 0 and float(jnp.max(jnp.abs(a1))) > 0  # not a degenerate case
+    scalar = lambda f: lambda p: jnp.sum(f(p)[0] * weights[:, None]) + jnp.sum(f(p)[1] * weights)
+    g1, g2 = jax.jit(jax.grad(scalar(separate)))(params), jax.jit(jax.grad(scalar(fused)))(params)
+    for x, y in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
+        np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-6)

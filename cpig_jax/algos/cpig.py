@@ -36,6 +36,7 @@ from cpig_jax.policies import (
     PolicyModel,
     action_std,
     make_policy,
+    sample_and_reference_loss,
     select_candidate,
 )
 from cpig_jax.settings import (
@@ -96,7 +97,8 @@ def make_cpig(
     name: str = "cpig",
 ) -> Algorithm:
     """CPIG's learner with the policy class `policy_kind` (`policies.make_policy`); `policy` and `critic`
-    replace the ones the config names (tests pass hand-made ones). Long because it is a factory: each of
+    replace the ones the config names (tests pass hand-made ones; a critic gives `init`, `apply` -> [2, ...]
+    and `apply_first` -> Q_beta1 alone, as `critics.TwinCritic`). Long because it is a factory: each of
     Algorithm 1's steps is a short closure over the networks and the static switches, bound once."""
     n_agents, obs_dim, act_dim, h = env.n_agents, env.obs_dim, env.act_dim, config.history_len
     action_mask = jnp.asarray(env.action_mask)
@@ -245,7 +247,13 @@ def make_cpig(
         sample_keys, ref_keys = split_each(jnp.stack([sample_key, ref_key]), n_agents)
 
         def loss_fn(actor):
-            new = over_agents(policy.sample)(actor, obs, psi, masks, sample_keys) * action_mask[:, None]
+            if use_reference:  # the actions and the reference loss in one network call where the policy can
+                new, per_sample = over_agents(functools.partial(sample_and_reference_loss, policy))(
+                    actor, learner.actor_ema, obs, own_actions, psi, masks, sample_keys, ref_keys
+                )
+            else:
+                new = over_agents(policy.sample)(actor, obs, psi, masks, sample_keys)
+            new = new * action_mask[:, None]
             joint = joint_with(batch.actions, new)
             q_new = critic.apply_first(learner.critic, batch.global_state[None], joint)
             pi_loss = jax.vmap(losses.policy_loss, in_axes=(0, None, None))(
@@ -255,9 +263,6 @@ def make_cpig(
                 ref_mask = losses.reference_mask(
                     reference_returns[None], q_new, config.reference_margin, baseline
                 )  # [n_agents, B]
-                per_sample = over_agents(policy.reference_loss)(
-                    actor, learner.actor_ema, obs, own_actions, psi, masks, ref_keys
-                )
                 ref_loss = jax.vmap(losses.masked_mean)(per_sample, ref_mask)
             else:
                 ref_mask, ref_loss = jnp.zeros_like(q_new), jnp.zeros((n_agents,))
