@@ -117,20 +117,28 @@ def chunk_rows(
             **point,
             "wall_time": wall_time,
         }
-        row.update({k: float(v[i]) for k, v in metrics.items() if k != "env_steps"})
+        row.update(
+            {
+                k: short_float(v[i]) if np.asarray(v).dtype == np.float32 else float(v[i])
+                for k, v in metrics.items()
+                if k != "env_steps"
+            }
+        )
         rows.append(row)
     return rows
 
 
 def _format(value: Any) -> str:
-    """A cell of metrics.csv: integers as they are; a float that float32 holds exactly (every metric: they
-    come from float32 arrays) as float32's shortest round-trip digits (`np.float32(text)` gives the value
-    back bit for bit, at about half the characters of float64's repr); any other float as float64's repr."""
     if isinstance(value, bool | int | np.integer):
         return str(int(value))
-    value = float(value)
-    single = np.float32(value)
-    return str(single) if np.isfinite(single) and float(single) == value else repr(value)
+    return repr(float(value))
+
+
+def short_float(value: Any) -> float:
+    """A float32 metric as the float64 of float32's shortest round-trip digits (`np.float32(x)` gives the
+    same bits back): metrics.csv then writes it in about half the characters of the float32 value's exact
+    float64 repr, and the rows read back equal the rows written."""
+    return float(str(np.float32(value)))
 
 
 def format_rows(rows: list[dict[str, Any]], header: list[str], with_header: bool) -> str:

@@ -542,21 +542,21 @@ def test_stop_signals_record_the_first_signal_and_restore_the_handlers():
 
 
 def test_metrics_csv_cells_keep_float32_values_exactly_in_fewer_digits(tmp_path):
-    """metrics.csv writes float32 metrics as float32's shortest round-trip digits: a cell parsed back and
-    cast to float32 has the same bits, in fewer characters than float64's repr; other floats (wall_time)
-    keep float64's repr, NaN stays NaN."""
+    """chunk_rows turns float32 metrics into float32's shortest round-trip digits: each cell read back and
+    cast to float32 has the same bits as the metric, the rows read back equal the rows written, and the
+    cells take fewer characters than the float32 values' exact float64 repr; NaN stays NaN."""
     rng = np.random.default_rng(0)
     values = (rng.normal(size=200) * 10.0 ** rng.integers(-8, 8, size=200)).astype(np.float32)
-    rows = [
-        {"step": 10 * i, "seed": 0, "wall_time": 1.0 / 3.0 + i, "m": float(v)} for i, v in enumerate(values)
-    ]
-    rows.append({"step": 9999, "seed": 0, "wall_time": 2.0, "m": float("nan")})
+    values[-1] = np.nan
+    metrics = {"env_steps": np.full(200, 10), "eval_return": values, "eval_return_std": values * 0}
+    rows = outputs.chunk_rows(metrics, [({}, seed) for seed in range(200)], wall_time=0.5)
     path = tmp_path / "metrics.csv"
-    outputs.MetricsCSV(path, ["step", "seed", "wall_time", "m"]).append(rows)
+    header = outputs.columns((), list(metrics))
+    outputs.MetricsCSV(path, header).append(rows)
     _, back = outputs.read_rows(path)
-    got = np.array([r["m"] for r in back[:-1]], dtype=np.float32)
-    np.testing.assert_array_equal(got.view(np.uint32), values.view(np.uint32))
-    assert np.isnan(back[-1]["m"])
-    assert [r["wall_time"] for r in back] == [r["wall_time"] for r in rows]
-    cells = [line.split(",")[3] for line in path.read_text().splitlines()[1:-1]]
-    assert sum(map(len, cells)) < 0.7 * sum(len(repr(r["m"])) for r in rows[:-1])
+    assert back[:-1] == rows[:-1] and np.isnan(back[-1]["eval_return"])
+    got = np.array([r["eval_return"] for r in back], dtype=np.float32)
+    np.testing.assert_array_equal(got[:-1].view(np.uint32), values[:-1].view(np.uint32))
+    column = header.index("eval_return")
+    cells = [line.split(",")[column] for line in path.read_text().splitlines()[1:-1]]
+    assert sum(map(len, cells)) < 0.7 * sum(len(repr(float(v))) for v in values[:-1])
