@@ -1000,11 +1000,6 @@ def count_ops(hlo_text: str) -> dict[str, int]:
     return counts
 
 
-def update_hlo(env_name: str, algo_name: str, n_seeds: int = 1) -> str:
-    """Compiled HLO text of one `algo.update` (vmapped over `n_seeds`) at `time`'s section-1 config."""
-    return compiled_update(env_name, algo_name, n_seeds).as_text()
-
-
 def compiled_update(env_name: str, algo_name: str, n_seeds: int = 1):
     """The compiled `jax.jit(jax.vmap(algo.update))` over `n_seeds` at `time`'s section-1 config."""
     from cpig_jax.buffer import make_replay_buffer
