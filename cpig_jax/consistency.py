@@ -196,14 +196,20 @@ def sample_actions(
     """
     taus = sampling_taus(schedule, n_steps)
     shape = obs.shape[:-1] + (net.act_dim,)
-    keys = jax.random.split(key, n_steps)
-    u = taus[0] * jax.random.normal(keys[0], shape, obs.dtype)
+    u, keys = initial_noise(key, shape, obs.dtype, taus[0], n_steps)
     action = consistency_fn(net, params, obs, u, psi, guide_mask, taus[0], schedule)
     for tau_next, noise_key in zip(taus[1:], keys[1:], strict=True):
         noise_scale = math.sqrt(tau_next**2 - schedule.eps**2)
         u = action + noise_scale * jax.random.normal(noise_key, shape, obs.dtype)
         action = consistency_fn(net, params, obs, u, psi, guide_mask, tau_next, schedule)
     return action
+
+
+def initial_noise(key: jax.Array, shape, dtype, tau: float, n_steps: int) -> tuple[jax.Array, jax.Array]:
+    """u^T = tau z of the sampler's first step, and the `n_steps` keys it splits `key` into (the first drew
+    z; the others re-noise the later steps)."""
+    keys = jax.random.split(key, n_steps)
+    return tau * jax.random.normal(keys[0], shape, dtype), keys
 
 
 def reference_weighting(tau: jax.Array, weighting: str, sigma_data: float) -> jax.Array:
@@ -327,8 +333,7 @@ def sample_and_reconstruction_loss(
     if weighting not in WEIGHTINGS:
         raise ValueError(f"weighting={weighting!r} is not supported; allowed: {WEIGHTINGS}")
     (tau_t,) = sampling_taus(schedule, 1)
-    shape = obs.shape[:-1] + (net.act_dim,)
-    u_t = tau_t * jax.random.normal(jax.random.split(sample_key, 1)[0], shape, obs.dtype)
+    u_t, _ = initial_noise(sample_key, obs.shape[:-1] + (net.act_dim,), obs.dtype, tau_t, 1)
     noisy, tau = reconstruction_inputs(actions, ref_key, schedule)
     batch = obs.shape[:-1]
     twice = lambda x: jnp.concatenate([x, x])  # the two batches stacked on the first batch axis
