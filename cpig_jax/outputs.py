@@ -109,6 +109,11 @@ def chunk_rows(
     metrics: dict[str, np.ndarray], runs: list[tuple[dict[str, float], int]], wall_time: float
 ) -> list[dict[str, Any]]:
     """One row per run from a chunk's metrics (arrays with a leading [n_runs] axis)."""
+    values = {  # each metric converted once: float32 ones to their shortest digits
+        k: [short_float(x) for x in v] if np.asarray(v).dtype == np.float32 else [float(x) for x in v]
+        for k, v in metrics.items()
+        if k != "env_steps"
+    }
     rows = []
     for i, (point, seed) in enumerate(runs):
         row: dict[str, Any] = {
@@ -117,13 +122,7 @@ def chunk_rows(
             **point,
             "wall_time": wall_time,
         }
-        row.update(
-            {
-                k: short_float(v[i]) if np.asarray(v).dtype == np.float32 else float(v[i])
-                for k, v in metrics.items()
-                if k != "env_steps"
-            }
-        )
+        row.update({k: v[i] for k, v in values.items()})
         rows.append(row)
     return rows
 
