@@ -16,7 +16,9 @@ get SIGTERM, then SIGKILL), the results folders the preset names are packed into
 (checkpoints and replay buffers left out), and a summary table (job, exit status, seconds, the last line of
 its log) is printed last and written to `<out>/summary.md`. `<out>` defaults to $OUT (the device tool's
 folder that comes back), else `device_out/`. `--algos` replaces the methods of the preset's reproduction
-jobs (e.g. only the cells that are still missing).
+jobs (e.g. only the cells that are still missing), `--jobs` keeps only the named jobs, and `--seeds N
+--first-seed S` makes the reproduction jobs run seeds S..S+N-1 of each cell as one part (a cell too long
+for one machine's hold, made over several sessions; experiments/reproduce.py).
 
 Longer than one device command (at most 10 minutes): `--detach` starts the preset in a process session of
 its own (it outlives the command that started it, until the machine is given back) with its outputs in
@@ -266,6 +268,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--site", type=Path, default=Path("/tmp/site"), help="where they are installed")
     p.add_argument("--dry-run", action="store_true", help="print the jobs' commands; run nothing")
     p.add_argument("--algos", default=None, help="methods of the reproduction jobs (replaces the preset's)")
+    p.add_argument("--jobs", default=None, help="comma list: run only these jobs of the preset")
+    p.add_argument("--seeds", default=None, help="seeds per cell of the reproduction jobs")
+    p.add_argument(
+        "--first-seed",
+        default=None,
+        help="with --seeds: the reproduction jobs make that seed part of each cell",
+    )
     p.add_argument("--detach", action="store_true", help="run in a process session of its own; return")
     p.add_argument("--run-dir", type=Path, default=None, help="a detached run's folder")
     p.add_argument("--collect", type=Path, default=None, metavar="RUN_DIR", help="a detached run's results")
@@ -283,8 +292,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.budget_s <= 0:
         p.error(f"--budget-s={args.budget_s}: must be > 0")
     preset = PRESETS[args.preset]
-    if args.algos is not None:
-        preset = with_algos(preset, args.algos)
+    if args.jobs is not None:
+        preset = only_jobs(preset, args.jobs)
+    reproduce_options = {"--algos": args.algos, "--seeds": args.seeds, "--first-seed": args.first_seed}
+    preset = with_options(preset, reproduce_options)
     if args.detach:
         return detach(args, argv if argv is not None else sys.argv[1:])
     if args.isolated:
@@ -313,17 +324,27 @@ def main(argv: list[str] | None = None) -> int:
     return max(abs(rc) for _, rc, _, _ in results)
 
 
-def with_algos(preset: Preset, algos: str) -> Preset:
-    """The preset with its reproduction jobs' `--algos` set to `algos`."""
+def with_options(preset: Preset, options: dict[str, str | None]) -> Preset:
+    """The preset with each given reproduction option (e.g. `--algos`) set on its reproduction jobs."""
     jobs = []
     for job in preset.jobs:
         argv = list(job.argv)
         if job.budgeted:
-            if "--algos" in argv:
-                del argv[argv.index("--algos") : argv.index("--algos") + 2]
-            argv += ["--algos", algos]
+            for name, value in options.items():
+                if value is not None:
+                    argv = [*drop_option(argv, name), name, value]
         jobs.append(dataclasses.replace(job, argv=tuple(argv)))
     return dataclasses.replace(preset, jobs=tuple(jobs))
+
+
+def only_jobs(preset: Preset, names: str) -> Preset:
+    """The preset with only the named jobs."""
+    wanted = names.split(",")
+    unknown = [n for n in wanted if n not in {job.name for job in preset.jobs}]
+    if unknown:
+        known = ", ".join(job.name for job in preset.jobs)
+        raise SystemExit(f"--jobs: {', '.join(unknown)}: not a job of this preset; its jobs: {known}")
+    return dataclasses.replace(preset, jobs=tuple(job for job in preset.jobs if job.name in wanted))
 
 
 def isolated(preset: Preset, run_dir: Path) -> Preset:

@@ -16,6 +16,13 @@ config.json, curve.png, log.txt and cell.json: command, device, date, wall time,
 deleted. An unfinished cell (stopped by --budget-s or a signal) keeps its checkpoints (ignored by git) and
 is resumed by running the same command again; finished cells are skipped.
 
+A cell can be made in seed parts, one command each (seeds are independent: each seed's root key is
+`jax.random.key(seed)` whatever runs beside it, `trainer.seed_keys`): `--first-seed S --seeds N` runs seeds
+S..S+N-1 into `<cell>/seeds_S-E/` and, once it is done, merges them into the cell (metrics.csv with every
+part's rows, summary.json and curve.png over all of them, config.json, cell.json with each part's
+session); the part folder keeps its own config.json, summary.json and log.txt. A part whose seeds the cell
+already holds is skipped; parts must share every setting but the seeds (else the merge refuses).
+
 When the cells are done (or with --report-only), the table's markdown (experiments/reproduce_report.py) is
 printed, written to `<out>/<table>.md` with one figure per task in `<out>/<table>/`, and, for the default
 --out, put between the table's marker comments in the repository's RESULTS.md.
@@ -243,10 +250,12 @@ class Cell:
     argv: list[str] = dataclasses.field(default_factory=list)
     status: str = "pending"
     wall_s: float = 0.0
+    whole: Path | None = None  # a seed part's cell (its dir is <whole>/seeds_S-E); None: the whole cell
+    first_seed: int | None = None
 
     @property
     def name(self) -> str:
-        return self.dir.name
+        return f"{self.whole.name}/{self.dir.name}" if self.whole else self.dir.name
 
 
 def read_summary(cell_dir: Path) -> dict | None:
@@ -279,6 +288,8 @@ def arg_path(path: Path) -> str:
 def fresh_argv(cell: Cell, scale: Scale, args: argparse.Namespace) -> list[str]:
     algo, extra = VARIANTS.get(cell.algo, (cell.algo, []))
     argv = ["--env", cell.task, "--reward", cell.reward, "--algo", algo, "--seeds", str(args.seeds)]
+    if cell.first_seed is not None:
+        argv += ["--seed", str(cell.first_seed)]
     argv += ["--steps", str(cell.steps), "--out", arg_path(cell.dir)]
     flags, sets = scale.settings(cell.task, algo)
     options = scale.reward_options(cell.task, cell.reward)
@@ -316,6 +327,138 @@ def plan_cell(cell: Cell, scale: Scale, args: argparse.Namespace) -> Cell:
             shutil.rmtree(cell.dir)
         cell.action, cell.argv = "fresh", fresh_argv(cell, scale, args)
     return cell
+
+
+def part_dir(whole: Path, first_seed: int, n_seeds: int) -> Path:
+    return whole / f"seeds_{first_seed}-{first_seed + n_seeds - 1}"
+
+
+def merged_seeds(whole: Path, steps: int) -> set[int]:
+    """The seeds a cell holds at `steps` or more, in every sweep point (summary.json)."""
+    summary = read_summary(whole)
+    points = [p for p in (summary or {}).get("points", []) if p["final_step"] >= steps]
+    if not points or len(points) < len(summary["points"]):
+        return set()
+    return set.intersection(*(set(p["seeds"]) for p in points))
+
+
+def plan_part(cell: Cell, scale: Scale, args: argparse.Namespace) -> Cell:
+    """A seed part: skip it when its cell holds its seeds, refuse seeds the cell holds in part, else plan
+    its own folder as a cell (skip, resume, fresh, stale); a part done but not merged is merged now."""
+    wanted = set(range(cell.first_seed, cell.first_seed + args.seeds))
+    held = merged_seeds(cell.whole, cell.steps)
+    if wanted <= held:
+        cell.action, cell.status = "skip", "done (its seeds are in the cell)"
+        return cell
+    if wanted & held:
+        cell.action = "stale"
+        cell.status = (
+            f"refused: the cell already holds seed(s) {', '.join(map(str, sorted(wanted & held)))}; "
+            f"it has {', '.join(map(str, sorted(held)))}"
+        )
+        return cell
+    if has_checkpoint(cell.whole):
+        cell.action = "stale"
+        cell.status = (
+            f"refused: {cell.whole} is an unfinished run of the whole cell; resume it without --first-seed"
+        )
+        return cell
+    plan_cell(cell, scale, args)
+    if cell.action == "skip" and (cell.dir / "metrics.csv").exists():
+        merge_part(cell, scale)
+    return cell
+
+
+def merge_part(part: Cell, scale: Scale) -> None:
+    """Merge a finished seed part into its cell: metrics.csv (the cell's rows of other seeds + the part's),
+    summary.json and curve.png over them all, config.json (the seeds, each part's command, device and
+    versions), cell.json (every part's sessions) and a log.txt naming the parts' logs. The part's
+    metrics.csv and curve.png are then removed (the cell holds its rows: each row stored once)."""
+    from cpig_jax import outputs
+
+    whole, src = part.whole, part.dir
+    part_config = json.loads((src / "config.json").read_text())
+    header, rows = outputs.read_rows(src / "metrics.csv")
+    new_seeds = set(part_config["seeds"])
+    if (whole / "metrics.csv").exists():
+        whole_config = json.loads((whole / "config.json").read_text())
+        mine, theirs = part_config["config"], whole_config["config"]
+        differ = sorted(
+            k for k in {*mine, *theirs} if k not in ("seed", "n_seeds") and mine.get(k) != theirs.get(k)
+        )
+        if part_config.get("sweep") != whole_config.get("sweep"):
+            differ.append("the sweep grid")
+        old_header, old_rows = outputs.read_rows(whole / "metrics.csv")
+        if old_header != header:
+            differ.append("the metrics.csv columns")
+        if differ:
+            raise SystemExit(
+                f"{src}: cannot merge into {whole}: the part differs from the cell in {', '.join(differ)}; "
+                "move one of them away"
+            )
+        rows = [r for r in old_rows if r["seed"] not in new_seeds] + rows
+        parts = [q for q in whole_config.get("parts", []) if not set(q["seeds"]) & new_seeds]
+    else:
+        whole_config, parts = part_config, []
+    sweep_keys = rr.sweep_keys_of(rows)
+    rows.sort(key=lambda r: (r["step"], *(r[k] for k in sweep_keys), r["seed"]))
+    seeds = sorted({r["seed"] for r in rows})
+    parts = sorted(
+        [*parts, {k: part_config.get(k) for k in ("seeds", "command", "created", "device", "versions")}],
+        key=lambda q: q["seeds"][0],
+    )
+    runs = {json.dumps(r, sort_keys=True): r for c in (whole_config, part_config) for r in c.get("runs", [])}
+    merged = {
+        **whole_config,
+        "config": {**whole_config["config"], "seed": seeds[0], "n_seeds": len(seeds)},
+        "seeds": seeds,
+        "runs": sorted(runs.values(), key=lambda r: (*(r.get(k, 0) for k in sweep_keys), r["seed"])),
+        "command": parts[0]["command"],
+        "parts": parts,
+    }
+    outputs.MetricsCSV(whole / "metrics.csv", header).rewrite(rows)
+    outputs.write_json(whole / "summary.json", outputs.summarize(rows, sweep_keys))
+    outputs.write_json(whole / "config.json", merged)
+    title = f"{part.task} ({part.reward}), {part.algo}"
+    title = f"{scale.label}: {title}" if scale.label else title
+    outputs.plot_curve(rows, sweep_keys, whole / "curve.png", title)
+    part_dirs = [part_dir(whole, q["seeds"][0], len(q["seeds"])) for q in parts]
+    logs = "\n".join(
+        f"seeds {q['seeds'][0]}-{q['seeds'][-1]}: {d.name}/log.txt"
+        for q, d in zip(parts, part_dirs, strict=True)
+    )
+    (whole / "log.txt").write_text(f"This cell was made in seed parts; each part's log:\n{logs}\n")
+    write_whole_cell_json(part, scale, part_dirs, seeds)
+    for name in ("metrics.csv", "curve.png"):
+        (src / name).unlink(missing_ok=True)
+    print(f"[merge] {part.name} -> {whole.name}: seeds {', '.join(map(str, seeds))}", flush=True)
+
+
+def write_whole_cell_json(part: Cell, scale: Scale, part_dirs: list[Path], seeds: list[int]) -> None:
+    """The cell's cell.json from its parts': every part's sessions (each with its seeds), one device line."""
+    from cpig_jax import outputs
+
+    found = [d for d in part_dirs if (d / "cell.json").exists()]
+    records = [json.loads((d / "cell.json").read_text()) for d in found]
+    sessions = [
+        {**s, "seeds": json.loads((d / "config.json").read_text())["seeds"]}
+        for d, r in zip(found, records, strict=True)
+        for s in r.get("sessions", [])
+    ]
+    devices = list(dict.fromkeys(r["device"] for r in records))
+    n = scale.seeds
+    record = {
+        **records[0],
+        "cell": part.whole.name,
+        "status": "done" if len(seeds) >= n else f"{len(seeds)} of {n} seeds",
+        "seeds": seeds,
+        "device": "; ".join(devices),
+        "platform": "; ".join(dict.fromkeys(r["platform"] for r in records)),
+        "device_kind": "; ".join(dict.fromkeys(r["device_kind"] for r in records)),
+        "wall_s": round(sum(s["wall_s"] for s in sessions), 1),
+        "sessions": sessions,
+    }
+    outputs.write_json(part.whole / "cell.json", record)
 
 
 def probe_device() -> dict[str, str]:
@@ -458,6 +601,8 @@ def after_cell(cell: Cell, scale: Scale, run: Running, rc: int, device: dict, ar
     else:
         cell.status = f"failed (exit {rc}; see {cell.dir / 'log.txt'})"
     write_cell_json(cell, scale, run, rc, device, parent_argv)
+    if rc == 0 and cell.whole is not None:
+        merge_part(cell, scale)
 
 
 def relabel_curve(cell: Cell, scale: Scale) -> None:
@@ -617,6 +762,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a("--seeds", type=int, help="seeds per cell (default: 5 paper, 3 cpu)")
     a(
+        "--first-seed",
+        type=int,
+        metavar="S",
+        help="seeds S..S+seeds-1 as a part of each cell (<cell>/seeds_S-E/), merged into it when done",
+    )
+    a(
         "--steps",
         type=int,
         help="env steps per seed for every cell (default: paper 2M MPE / 5M MuJoCo; cpu 100k)",
@@ -665,21 +816,20 @@ def main(argv: list[str] | None = None) -> int:
         args.algos.split(",") if args.algos else None,
     )
     selected = [c for c in selected if scale.tasks is None or c[0] in scale.tasks]
-    cell_list = [
-        Cell(
-            args.table,
-            task,
-            algo,
-            args.reward,
-            args.steps or scale.steps(task),
-            rr.cell_path(out, args.table, task, args.reward, algo),
-        )
-        for task, algo in selected
-    ]
+    if args.first_seed is not None and args.first_seed < 0:
+        raise SystemExit(f"--first-seed={args.first_seed}: must be >= 0")
+    cell_list = []
+    for task, algo in selected:
+        whole = rr.cell_path(out, args.table, task, args.reward, algo)
+        cell = Cell(args.table, task, algo, args.reward, args.steps or scale.steps(task), whole)
+        if args.first_seed is not None:  # a seed part, in its own folder of the cell
+            cell.whole, cell.first_seed = whole, args.first_seed
+            cell.dir = part_dir(whole, args.first_seed, args.seeds)
+        cell_list.append(cell)
     failed = False
     if not args.report_only:
         for cell in cell_list:
-            plan_cell(cell, scale, args)
+            (plan_part if cell.whole else plan_cell)(cell, scale, args)
             if cell.action in ("skip", "stale"):
                 print(f"[{cell.action}] {cell.name}: {cell.status}", flush=True)
         run_cells([c for c in cell_list if c.action in ("resume", "fresh")], scale, args, argv)

@@ -50,7 +50,7 @@ def test_unknown_preset_and_bad_budget_are_refused():
 
 
 def test_algos_replace_the_reproduction_jobs_methods_and_isolated_jobs_write_outside_the_repo(tmp_path):
-    preset = device_run.with_algos(device_run.PRESETS["table1-cpu-mpe"], "cmae,cpig")
+    preset = device_run.with_options(device_run.PRESETS["table1-cpu-mpe"], {"--algos": "cmae,cpig"})
     for job in preset.jobs:
         assert job.argv.count("--algos") == 1 and job.argv[job.argv.index("--algos") + 1] == "cmae,cpig"
     moved = device_run.isolated(preset, tmp_path / "run")
@@ -101,3 +101,25 @@ def test_collect_of_a_run_still_going_packs_only_its_own_new_files(tmp_path):
     assert "cells/reproduce/table1/new/metrics.csv" in names
     assert not any(n.endswith("old/metrics.csv") or "checkpoints" in n for n in names)
     assert (out / "driver.log").exists() and (out / "logs.tgz").exists() and not (out / "summary.md").exists()
+
+
+def test_a_seed_part_of_one_job_reaches_only_that_reproduction_job():
+    cmd = [
+        sys.executable,
+        "experiments/device_run.py",
+        "table1-sparse-mpe",
+        "--dry-run",
+        "--jobs",
+        "navigation",
+    ]
+    cmd += ["--algos", "cpig", "--seeds", "2", "--first-seed", "0"]
+    out = (
+        subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=True).stdout.strip().splitlines()
+    )
+    assert len(out) == 1 and "--envs navigation" in out[0]
+    assert out[0].endswith("--algos cpig --seeds 2 --first-seed 0")
+    bad = subprocess.run([*cmd[:3], "--jobs", "navigaton"], cwd=REPO, capture_output=True, text=True)
+    assert (
+        bad.returncode == 1
+        and "navigaton: not a job of this preset; its jobs: navigation, reference" in bad.stderr
+    )

@@ -272,3 +272,69 @@ def test_two_cells_side_by_side_stop_on_budget_resume_and_keep_only_small_files(
         assert "env steps" in (cell_dir / "log.txt").read_text()
     assert reproduce.main(base) == 0
     assert "[skip] navigation-sparse-cpig: done" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_a_cell_made_in_seed_parts_equals_the_cell_made_at_once(tmp_path, capsys):
+    base = ["table1", "--envs", "navigation", "--algos", "hatd3", "--smoke", "--steps", "200"]
+    parts, whole = tmp_path / "parts", tmp_path / "whole"
+    cell = parts / "table1" / "navigation-sparse-hatd3"
+    assert reproduce.main([*base, "--out", str(parts), "--first-seed", "1", "--seeds", "1"]) == 0
+    assert (
+        "[merge] navigation-sparse-hatd3/seeds_1-1 -> navigation-sparse-hatd3: seeds 1"
+        in capsys.readouterr().out
+    )
+    assert json.loads((cell / "cell.json").read_text())["status"] == "1 of 5 seeds"
+    assert reproduce.main([*base, "--out", str(parts), "--first-seed", "0", "--seeds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "seeds 0, 1" in out and "| navigation | hatd3 | all, r=0.3 | 200 | 2 |" in out
+    assert reproduce.main([*base, "--out", str(parts), "--first-seed", "0", "--seeds", "1"]) == 0
+    assert (
+        "[skip] navigation-sparse-hatd3/seeds_0-0: done (its seeds are in the cell)"
+        in capsys.readouterr().out
+    )
+    assert reproduce.main([*base, "--out", str(parts), "--first-seed", "1", "--seeds", "2"]) == 0
+    assert "refused: the cell already holds seed(s) 1; it has 0, 1" in capsys.readouterr().out
+    assert not (cell / "seeds_1-2").exists()
+    # the same two seeds vmapped together in one run: the same rows, seed by seed
+    assert reproduce.main([*base, "--out", str(whole), "--seeds", "2"]) == 0
+    merged = rr.read_cell(cell)
+    together = rr.read_cell(whole / "table1" / "navigation-sparse-hatd3")
+    assert [(r["step"], r["seed"]) for r in merged] == [(r["step"], r["seed"]) for r in together]
+    for a, b in zip(merged, together, strict=True):
+        assert a["eval_return"] == pytest.approx(b["eval_return"], abs=1e-6)
+        assert a["critic_loss"] == pytest.approx(b["critic_loss"], rel=1e-4, abs=1e-6)
+    config = json.loads((cell / "config.json").read_text())
+    assert config["seeds"] == [0, 1] and config["config"]["n_seeds"] == 2
+    assert [p["seeds"] for p in config["parts"]] == [[0], [1]]
+    record = json.loads((cell / "cell.json").read_text())
+    assert [s["seeds"] for s in record["sessions"]] == [[0], [1]] and record["device"] == "cpu (cpu)"
+    assert json.loads((cell / "summary.json").read_text())["points"][0]["seeds"] == [0, 1]
+    for part in ("seeds_0-0", "seeds_1-1"):  # each row is stored once: in the cell
+        assert sorted(p.name for p in (cell / part).iterdir()) == [
+            "cell.json",
+            "config.json",
+            "log.txt",
+            "summary.json",
+        ]
+    assert "seeds_0-0/log.txt" in (cell / "log.txt").read_text()
+
+
+def test_a_seed_part_with_other_settings_is_not_merged(tmp_path):
+    whole = tmp_path / "table1" / "navigation-sparse-cpig"
+    for name, lr, seed in (("seeds_0-0", 0.1, 0), ("seeds_1-1", 0.2, 1)):
+        part = whole / name
+        write_metrics(part, [(100, seed, 1.0, 0)])
+        config = {"config": {"seed": seed, "n_seeds": 1, "actor_lr": lr}, "sweep": {}, "seeds": [seed]}
+        (part / "config.json").write_text(json.dumps({**config, "runs": [{"seed": seed}], "command": []}))
+        (part / "cell.json").write_text(
+            json.dumps({"device": "cpu (cpu)", "platform": "cpu", "device_kind": "cpu", "sessions": []})
+        )
+    cell = lambda name, seed: reproduce.Cell(  # noqa: E731
+        "table1", "navigation", "cpig", "sparse", 100, whole / name, whole=whole, first_seed=seed
+    )
+    scale = reproduce.SCALES["paper"]
+    reproduce.merge_part(cell("seeds_0-0", 0), scale)
+    with pytest.raises(SystemExit, match="differs from the cell in actor_lr"):
+        reproduce.merge_part(cell("seeds_1-1", 1), scale)
+    assert [r["seed"] for r in rr.read_cell(whole)] == [0]
