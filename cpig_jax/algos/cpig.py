@@ -284,18 +284,13 @@ def make_cpig(
         }
         return learner, metrics
 
-    def update_critics(learner: CPIGLearner, batch: Batch, psi_next, masks, keys: jax.Array, hp: HParams):
-        """Eq. 7 with clipped double-Q, n-step (module docstring): the bootstrap actions come from the EMA
-        policies at the observations m steps ahead, `psi_next` the intentions of those histories. With
-        n_step = 1 the n-step fields are r, gamma (1 - terminal), s' and o', so this is eq. 7 itself.
-        `keys`: one per agent, for the bootstrap actions."""
-        next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
-        next_actions = over_agents(policy.sample)(learner.actor_ema, next_obs, psi_next, masks, keys)
-        next_actions = jnp.swapaxes(next_actions * action_mask[:, None], 0, 1)  # [B, n_agents, A]
-        next_q = critic.apply(learner.critic_target, batch.nstep_global_state, next_actions)
+    def update_critics(learner: CPIGLearner, batch: Batch, next_q: jax.Array, hp: HParams):
+        """Eq. 7 with clipped double-Q, n-step (module docstring): `next_q` is min_i Q_target_i at the
+        state m steps ahead under the EMA policies' actions there (`bootstrap_q`). With n_step = 1 the
+        n-step fields are r, gamma (1 - terminal), s' and o', so this is eq. 7 itself."""
         # R^(n) + gamma^m (1 - terminal) min_i Q_target_i: hatd3.nstep_td_target's formula, not imported
         # from there so that the registry keeps its order (CPIG's names first).
-        target = batch.nstep_reward + batch.nstep_discount * jnp.min(next_q, axis=0)
+        target = batch.nstep_reward + batch.nstep_discount * next_q
 
         def loss_fn(params):
             return losses.critic_loss(critic.apply(params, batch.global_state, batch.actions), target)
@@ -308,23 +303,28 @@ def make_cpig(
             "critic_loss": loss
         }
 
-    def bootstrapped_returns(
-        learner: CPIGLearner, batch: Batch, psi_tail, masks, keys: jax.Array, hp: HParams
-    ):
+    def bootstrap_q(learner: CPIGLearner, obs_history, global_state, psi, masks, keys: jax.Array):
+        """min_i Q_target_i(s, u) with u the EMA policies' actions at the histories' last observations:
+        the bootstrap of the critic target (at t + m) and of the reference returns (at the time limit),
+        both from the networks as they are before this update's actor and critic steps (a choice: the
+        order of TD3, whose targets are those of before the update; docs/design_choices.md), so that the
+        two bootstraps are ONE call of the EMA policy and one of the target critics over both batches.
+        `obs_history` [B', n_agents, h, obs_dim], `psi` [n_agents, B', m], `masks` [n_agents, B'],
+        `keys` one per agent. -> [B']."""
+        obs = jnp.swapaxes(obs_history[..., -1, :], 0, 1)  # [n_agents, B', obs_dim]
+        actions = over_agents(policy.sample)(learner.actor_ema, obs, psi, masks, keys)
+        actions = jnp.swapaxes(actions * action_mask[:, None], 0, 1)  # [B', n_agents, A]
+        return jnp.min(critic.apply(learner.critic_target, global_state, actions), axis=0)
+
+    def bootstrapped_returns(batch: Batch, tail_q: jax.Array, hp: HParams) -> jax.Array:
         """R + gamma^k min_i Q_target_i(s_T, u_T) where the episode hit its time limit at T = t + k.
 
         The stored return-to-go stops at the time limit while Q bootstraps through it, so without this tail
         R >= Q would hold for nearly every old sample of a time-limited task (a choice; see README).
-        It is the critic target's bootstrap (EMA policies, min over the target critics) with m = the steps
-        to the episode's end rather than n_step, so R and Q compare like with like at any n_step.
-        `keys`: one per agent, for the tail actions.
+        It is the critic target's bootstrap (EMA policies, min over the target critics: `tail_q` from
+        `bootstrap_q`) with m = the steps to the episode's end rather than n_step, so R and Q compare like
+        with like at any n_step.
         """
-        if not config.reference_bootstrap:
-            return batch.returns_to_go
-        tail_obs = jnp.swapaxes(batch.tail_obs_history[..., -1, :], 0, 1)
-        tail_actions = over_agents(policy.sample)(learner.actor_ema, tail_obs, psi_tail, masks, keys)
-        tail_actions = jnp.swapaxes(tail_actions * action_mask[:, None], 0, 1)
-        tail_q = jnp.min(critic.apply(learner.critic_target, batch.tail_global_state, tail_actions), axis=0)
         tail = jnp.where(batch.tail_truncated, hp.gamma**batch.steps_to_tail * tail_q, 0.0)
         return batch.returns_to_go + jax.lax.stop_gradient(tail)
 
@@ -355,8 +355,8 @@ def make_cpig(
         }
 
     def update(learner: CPIGLearner, batch: Batch, key: jax.Array, hp: HParams):
-        code_key, mask_key, actor_key, critic_key, tail_key = jax.random.split(key, 5)
-        critic_keys, tail_keys = split_each(jnp.stack([critic_key, tail_key]), n_agents)
+        code_key, mask_key, actor_key, critic_key, _ = jax.random.split(key, 5)  # 5: the keys of before
+        critic_keys = jax.random.split(critic_key, n_agents)
         metrics = {}
         if use_intention:
             learner, metrics = update_intention(learner, batch, hp, code_key)
@@ -366,12 +366,25 @@ def make_cpig(
         psi, psi_next, psi_tail = infer_psi(learner, jnp.moveaxis(histories, 2, 0)).swapaxes(0, 1)
         masks = guidance_masks(mask_key, hp, (3, n_agents, batch.reward.shape[0]))
         reference_returns = batch.returns_to_go
-        if use_reference:
-            reference_returns = bootstrapped_returns(learner, batch, psi_tail, masks[2], tail_keys, hp)
+        if use_reference and config.reference_bootstrap:  # both bootstraps in one call: [next; tail]
+            q = bootstrap_q(
+                learner,
+                jnp.concatenate([batch.nstep_obs_history, batch.tail_obs_history]),
+                jnp.concatenate([batch.nstep_global_state, batch.tail_global_state]),
+                jnp.concatenate([psi_next, psi_tail], axis=1),
+                jnp.concatenate([masks[1], masks[2]], axis=1),
+                critic_keys,
+            )
+            next_q, tail_q = jnp.split(q, 2)
+            reference_returns = bootstrapped_returns(batch, tail_q, hp)
+        else:
+            next_q = bootstrap_q(
+                learner, batch.nstep_obs_history, batch.nstep_global_state, psi_next, masks[1], critic_keys
+            )
         learner, actor_metrics = update_actors(
             learner, batch, reference_returns, psi, masks[0], actor_key, hp
         )
-        learner, critic_metrics = update_critics(learner, batch, psi_next, masks[1], critic_keys, hp)
+        learner, critic_metrics = update_critics(learner, batch, next_q, hp)
         return learner, {**metrics, **actor_metrics, **critic_metrics}
 
     return Algorithm(
