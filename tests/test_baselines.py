@@ -2,6 +2,7 @@
 HASAC (squashed-Gaussian log-prob, temperature loss, soft target), MAPPO (GAE, clipped surrogate, value
 clipping, value normalisation), HARL's sequential update order, and the trainer's on-policy path."""
 
+import functools
 import math
 
 import jax
@@ -134,6 +135,46 @@ def test_hatd3_second_agent_sees_first_agents_updated_action(hatd3_run):
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6),
                  take(out.actor, 1), agent1_step(new_a0))  # fmt: skip
     assert changed(take(out.actor, 1), agent1_step(old_a0)), "with agent 0's old action the step differs"
+
+
+def test_hatd3_steps_alone_touch_only_their_own_networks_and_average_the_targets_by_tau():
+    """HATD3's module-level steps called one at a time: the critic step moves the critic and the step
+    count only; the actor step raises Q1 at the batch's states, leaves the critic alone and moves each
+    target by tau toward its network (polyak, HARL's soft update)."""
+    env = ToyEnv()
+    config = Config(algo="hatd3", **SMALL)
+    nets, hp = hatd3.make_nets(config, env), make_hparams(config)
+    batch = replay_batch(env)
+    batch = batch.replace(**{
+        f: getattr(batch, f) / 100.0
+        for f in ("obs_history", "global_state", "nstep_obs_history", "nstep_global_state")
+    })  # fmt: skip
+    learner = hatd3.init(nets, jax.random.key(0), hp)
+    next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)
+    critic_step = jax.jit(functools.partial(hatd3.update_critic, nets))
+    after_critic, _ = critic_step(
+        learner, batch, nets.all_policies(learner.actor_target, next_obs), jax.random.key(1), hp
+    )
+    assert int(after_critic.step) == 1 and changed(after_critic.critic, learner.critic)
+    for field in ("actor", "actor_target", "critic_target", "actor_opt"):
+        assert not changed(getattr(after_critic, field), getattr(learner, field)), field
+
+    obs = jnp.swapaxes(batch.obs, 0, 1)
+    joint_of = lambda actor: jnp.swapaxes(nets.all_policies(actor, obs) * nets.action_mask[:, None], 0, 1)
+    q1 = lambda lr, actor: float(
+        jnp.mean(nets.critic.apply_first(lr.critic, batch.global_state, joint_of(actor)))
+    )
+    actor_step = jax.jit(functools.partial(hatd3.update_actors, nets))
+    after = actor_step(after_critic, batch, joint_of(after_critic.actor), jax.random.key(2), hp)
+    assert not changed(after.critic, after_critic.critic) and changed(after.actor, after_critic.actor)
+    assert q1(after, after.actor) > q1(
+        after, after_critic.actor
+    )  # the deterministic policy gradient's ascent
+    tau = float(hp.tau)
+    close = functools.partial(np.testing.assert_allclose, rtol=1e-6, atol=1e-7)
+    polyak = lambda target, new: jax.tree.map(lambda t, n: (1 - tau) * t + tau * n, target, new)
+    jax.tree.map(close, after.actor_target, polyak(learner.actor_target, after.actor))
+    jax.tree.map(close, after.critic_target, polyak(learner.critic_target, after.critic))
 
 
 def test_sequential_update_passes_updated_actions_along_the_order():

@@ -14,8 +14,10 @@ clips none off-policy), the last observation of the history as input.
 
 from __future__ import annotations
 
+import functools
 import math
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -91,119 +93,163 @@ def make_harl_critic(config: Config) -> TwinCritic:
     )
 
 
+class HATD3Nets(NamedTuple):
+    """The networks and the env's sizes a HATD3 learner's steps need (`make_nets`); every step below takes
+    it first, so a test can call one step on a hand-made batch."""
+
+    config: Config
+    actor_init: Callable  # (key, obs) -> one agent's actor params
+    policy: Callable  # (params, obs) -> tanh actions
+    critic: TwinCritic
+    action_mask: jax.Array  # [n_agents, act_dim]
+    n_agents: int
+    obs_dim: int
+    act_dim: int
+    state_dim: int
+
+    def all_policies(self, actor: dict, obs: jax.Array) -> jax.Array:
+        """Stacked params, [n_agents, ..., obs_dim] -> [n_agents, ..., act_dim]."""
+        return jax.vmap(self.policy)(actor, obs)
+
+
+def make_nets(config: Config, env: MultiAgentEnv) -> HATD3Nets:
+    actor_init, policy = make_tanh_actor(config.harl_hidden, env.act_dim, config.feature_norm)
+    return HATD3Nets(
+        config=config,
+        actor_init=actor_init,
+        policy=policy,
+        critic=make_harl_critic(config),
+        action_mask=jnp.asarray(env.action_mask),
+        n_agents=env.n_agents,
+        obs_dim=env.obs_dim,
+        act_dim=env.act_dim,
+        state_dim=env.state_dim,
+    )
+
+
 def make_hatd3(config: Config, env: MultiAgentEnv) -> Algorithm:
-    """HATD3 behind the `Algorithm` interface.
+    """HATD3 behind the `Algorithm` interface: this module's steps bound to the networks (`make_nets`)."""
+    nets = make_nets(config, env)
+    bind = lambda f: functools.partial(f, nets)  # noqa: E731
+    return Algorithm(name="hatd3", init=bind(init), act=bind(act), update=bind(update), metric_names=METRICS)
 
-    Long because it is a factory (Brax's pattern): short closures that bind the static settings and the
-    env's sizes, none long itself, returned as one bundle of pure functions."""
-    n_agents, obs_dim, act_dim = env.n_agents, env.obs_dim, env.act_dim
-    action_mask = jnp.asarray(env.action_mask)
-    actor_init, policy = make_tanh_actor(config.harl_hidden, act_dim, config.feature_norm)
-    critic = make_harl_critic(config)
-    all_policies = jax.vmap(policy)  # stacked params, [n_agents, ..., obs_dim] -> [n_agents, ..., act_dim]
 
-    def init(key: jax.Array, hp: HParams) -> HATD3Learner:
-        actor_key, critic_key = jax.random.split(key)
-        actor = jax.vmap(lambda k: actor_init(k, jnp.zeros((1, obs_dim))))(
-            jax.random.split(actor_key, n_agents)
-        )
-        critic_params = critic.init(
-            critic_key, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n_agents, act_dim))
-        )
-        return HATD3Learner(
-            actor=actor,
-            actor_target=actor,
-            critic=critic_params,
-            critic_target=critic_params,
-            actor_opt=jax.vmap(lambda p: init_opt(OPTIMIZER, p, hp.actor_lr))(actor),
-            critic_opt=init_opt(OPTIMIZER, critic_params, hp.critic_lr),
-            step=jnp.zeros((), jnp.int32),
-        )
+def init(nets: HATD3Nets, key: jax.Array, hp: HParams) -> HATD3Learner:
+    actor_key, critic_key = jax.random.split(key)
+    actor = jax.vmap(lambda k: nets.actor_init(k, jnp.zeros((1, nets.obs_dim))))(
+        jax.random.split(actor_key, nets.n_agents)
+    )
+    critic_params = nets.critic.init(
+        critic_key, jnp.zeros((1, nets.state_dim)), jnp.zeros((1, nets.n_agents, nets.act_dim))
+    )
+    return HATD3Learner(
+        actor=actor,
+        actor_target=actor,
+        critic=critic_params,
+        critic_target=critic_params,
+        actor_opt=jax.vmap(lambda p: init_opt(OPTIMIZER, p, hp.actor_lr))(actor),
+        critic_opt=init_opt(OPTIMIZER, critic_params, hp.critic_lr),
+        step=jnp.zeros((), jnp.int32),
+    )
 
-    def act(
-        learner: HATD3Learner,
-        obs_history: jax.Array,
-        global_state: jax.Array,
-        key: jax.Array,
-        hp: HParams,
-        explore: bool,
-    ) -> jax.Array:
-        del global_state  # decentralised acting; no critic-based action selection
-        actions = all_policies(learner.actor, obs_history[:, -1])
-        if explore:  # HARL: Gaussian exploration noise (std 0.1) on the deterministic action
-            actions = actions + hp.exploration_noise * jax.random.normal(key, actions.shape)
-        return jnp.clip(actions, -1.0, 1.0) * action_mask
 
-    def update_critic(learner: HATD3Learner, batch: Batch, next_actions, key: jax.Array, hp: HParams):
-        """`next_actions`: [n_agents, B, A], the target actors' actions m steps ahead (`update` computes
-        them), before the smoothing noise."""
-        noise = jax.random.normal(key, next_actions.shape)
-        next_actions = smoothed_target_actions(
-            next_actions, noise, config.hatd3_policy_noise, config.hatd3_noise_clip
-        )
-        next_actions = jnp.swapaxes(next_actions * action_mask[:, None], 0, 1)
-        next_q = critic.apply(learner.critic_target, batch.nstep_global_state, next_actions)
-        target = nstep_td_target(batch.nstep_reward, batch.nstep_discount, next_q)
-        loss_fn = lambda p: losses.critic_loss(critic.apply(p, batch.global_state, batch.actions), target)
-        loss, grads = jax.value_and_grad(loss_fn)(learner.critic)
-        updates, opt = OPTIMIZER.update(grads, learner.critic_opt, learner.critic)
-        params = jax.tree.map(jnp.add, learner.critic, updates)
-        return learner.replace(critic=params, critic_opt=opt, step=learner.step + 1), loss
+def act(
+    nets: HATD3Nets,
+    learner: HATD3Learner,
+    obs_history: jax.Array,
+    global_state: jax.Array,
+    key: jax.Array,
+    hp: HParams,
+    explore: bool,
+) -> jax.Array:
+    del global_state  # decentralised acting; no critic-based action selection
+    actions = nets.all_policies(learner.actor, obs_history[:, -1])
+    if explore:  # HARL: Gaussian exploration noise (std 0.1) on the deterministic action
+        actions = actions + hp.exploration_noise * jax.random.normal(key, actions.shape)
+    return jnp.clip(actions, -1.0, 1.0) * nets.action_mask
 
-    def update_actors(learner: HATD3Learner, batch: Batch, joint: jax.Array, key: jax.Array, hp: HParams):
-        """HARL's sequential actor update, then polyak updates of the target actors and critics."""
-        obs = jnp.swapaxes(batch.obs, 0, 1)  # [n_agents, B, obs_dim]
-        tx = OPTIMIZER
 
-        def agent_step(i, agent_state, joint_actions, _key):
-            params, opt = agent_state
+def update_critic(
+    nets: HATD3Nets, learner: HATD3Learner, batch: Batch, next_actions: jax.Array, key: jax.Array, hp: HParams
+):
+    """`next_actions`: [n_agents, B, A], the target actors' actions m steps ahead (`update` computes
+    them), before the smoothing noise. -> (learner with the critic stepped and `step` + 1, loss)."""
+    config, critic = nets.config, nets.critic
+    noise = jax.random.normal(key, next_actions.shape)
+    next_actions = smoothed_target_actions(
+        next_actions, noise, config.hatd3_policy_noise, config.hatd3_noise_clip
+    )
+    next_actions = jnp.swapaxes(next_actions * nets.action_mask[:, None], 0, 1)
+    next_q = critic.apply(learner.critic_target, batch.nstep_global_state, next_actions)
+    target = nstep_td_target(batch.nstep_reward, batch.nstep_discount, next_q)
+    loss_fn = lambda p: losses.critic_loss(critic.apply(p, batch.global_state, batch.actions), target)  # noqa: E731
+    loss, grads = jax.value_and_grad(loss_fn)(learner.critic)
+    updates, opt = OPTIMIZER.update(grads, learner.critic_opt, learner.critic)
+    params = jax.tree.map(jnp.add, learner.critic, updates)
+    return learner.replace(critic=params, critic_opt=opt, step=learner.step + 1), loss
 
-            def loss_fn(p):
-                own = policy(p, obs[i]) * action_mask[i]
-                q = critic.apply_first(learner.critic, batch.global_state, joint_actions.at[:, i].set(own))
-                return deterministic_actor_loss(q)
 
-            grads = jax.grad(loss_fn)(params)
-            updates, opt = tx.update(grads, opt, params)
-            params = jax.tree.map(jnp.add, params, updates)
-            return (params, opt), policy(params, obs[i]) * action_mask[i], {}
+def update_actors(
+    nets: HATD3Nets, learner: HATD3Learner, batch: Batch, joint: jax.Array, key: jax.Array, hp: HParams
+):
+    """HARL's sequential actor update, then polyak updates of the target actors and critics. `joint`:
+    [B, n_agents, A], the current policies' joint action at the batch's observations."""
+    obs = jnp.swapaxes(batch.obs, 0, 1)  # [n_agents, B, obs_dim]
+    policy, mask = nets.policy, nets.action_mask
 
-        order_key, step_key = jax.random.split(key)
-        order = random_order(order_key, n_agents, config.harl_fixed_order)
-        (actor, actor_opt), _, _ = sequential_update(
-            order, (learner.actor, learner.actor_opt), joint, agent_step, jax.random.split(step_key, n_agents)
-        )
-        return learner.replace(
-            actor=actor,
-            actor_opt=actor_opt,
-            actor_target=tree_ema(learner.actor_target, actor, 1.0 - hp.tau),
-            critic_target=tree_ema(learner.critic_target, learner.critic, 1.0 - hp.tau),
-        )
+    def agent_step(i, agent_state, joint_actions, _key):
+        params, opt = agent_state
 
-    def update(learner: HATD3Learner, batch: Batch, key: jax.Array, hp: HParams):
-        noise_key, actor_key = jax.random.split(key)
-        next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
-        obs = jnp.swapaxes(batch.obs, 0, 1)
-        # The target actors at the next observations and the current actors at the batch's (neither changes
-        # in the critic step) in one call over the two parameter sets: one batched matmul per layer for both.
-        both = jax.tree.map(lambda a, b: jnp.stack([a, b]), learner.actor_target, learner.actor)
-        next_actions, actions = jax.vmap(all_policies)(both, jnp.stack([next_obs, obs]))
-        learner, critic_loss = update_critic(learner, batch, next_actions, noise_key, hp)
-        joint = jnp.swapaxes(actions * action_mask[:, None], 0, 1)  # [B, n_agents, A]
-        q_policy = critic.apply_first(learner.critic, batch.global_state, joint)
-        due = actor_update_due(learner.step, config.hatd3_policy_delay)
-        learner = jax.lax.cond(
-            due, lambda lr: update_actors(lr, batch, joint, actor_key, hp), lambda lr: lr, learner
-        )
-        metrics = {
-            "critic_loss": critic_loss,
-            "actor_loss": deterministic_actor_loss(q_policy),  # at the current policies, before this update
-            "q_mean": jnp.mean(q_policy),
-            "actor_updated": due.astype(jnp.float32),
-        }
-        return learner, metrics
+        def loss_fn(p):
+            own = policy(p, obs[i]) * mask[i]
+            q = nets.critic.apply_first(learner.critic, batch.global_state, joint_actions.at[:, i].set(own))
+            return deterministic_actor_loss(q)
 
-    return Algorithm(name="hatd3", init=init, act=act, update=update, metric_names=METRICS)
+        grads = jax.grad(loss_fn)(params)
+        updates, opt = OPTIMIZER.update(grads, opt, params)
+        params = jax.tree.map(jnp.add, params, updates)
+        return (params, opt), policy(params, obs[i]) * mask[i], {}
+
+    order_key, step_key = jax.random.split(key)
+    order = random_order(order_key, nets.n_agents, nets.config.harl_fixed_order)
+    (actor, actor_opt), _, _ = sequential_update(
+        order,
+        (learner.actor, learner.actor_opt),
+        joint,
+        agent_step,
+        jax.random.split(step_key, nets.n_agents),
+    )
+    return learner.replace(
+        actor=actor,
+        actor_opt=actor_opt,
+        actor_target=tree_ema(learner.actor_target, actor, 1.0 - hp.tau),
+        critic_target=tree_ema(learner.critic_target, learner.critic, 1.0 - hp.tau),
+    )
+
+
+def update(nets: HATD3Nets, learner: HATD3Learner, batch: Batch, key: jax.Array, hp: HParams):
+    """One critic step; every `hatd3_policy_delay`-th one the actors and targets too (module docstring)."""
+    noise_key, actor_key = jax.random.split(key)
+    next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
+    obs = jnp.swapaxes(batch.obs, 0, 1)
+    # The target actors at the next observations and the current actors at the batch's (neither changes
+    # in the critic step) in one call over the two parameter sets: one batched matmul per layer for both.
+    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), learner.actor_target, learner.actor)
+    next_actions, actions = jax.vmap(nets.all_policies)(both, jnp.stack([next_obs, obs]))
+    learner, critic_loss = update_critic(nets, learner, batch, next_actions, noise_key, hp)
+    joint = jnp.swapaxes(actions * nets.action_mask[:, None], 0, 1)  # [B, n_agents, A]
+    q_policy = nets.critic.apply_first(learner.critic, batch.global_state, joint)
+    due = actor_update_due(learner.step, nets.config.hatd3_policy_delay)
+    learner = jax.lax.cond(
+        due, lambda lr: update_actors(nets, lr, batch, joint, actor_key, hp), lambda lr: lr, learner
+    )
+    metrics = {
+        "critic_loss": critic_loss,
+        "actor_loss": deterministic_actor_loss(q_policy),  # at the current policies, before this update
+        "q_mean": jnp.mean(q_policy),
+        "actor_updated": due.astype(jnp.float32),
+    }
+    return learner, metrics
 
 
 # HATD3 MuJoCo: 10 envs, lr 5e-4 / 1e-3, exploration noise 0.1, n_step 5 (Hopper 3x1, Humanoid 17x1) or 10
