@@ -122,7 +122,8 @@ def make_nets(
     critic: TwinCritic | None = None,
     policy_kind: str = "consistency",
 ) -> CPIGNets:
-    """The networks of `make_cpig` (its arguments but `name`)."""
+    """The networks, optimiser and static switches of one CPIG learner (the policy class `policy_kind`,
+    `policies.make_policy`)."""
     policy = policy or make_policy(config, env.act_dim, policy_kind)
     # Action selection among candidates needs samples that differ: a deterministic policy takes one.
     n_eval, n_train = (config.eval_candidates, config.train_candidates) if policy.stochastic else (1, 1)
@@ -145,30 +146,12 @@ def make_nets(
     )
 
 
-def make_cpig(
-    config: Config,
-    env: MultiAgentEnv,
-    *,
-    use_intention: bool = True,
-    use_reference: bool = True,
-    policy: PolicyModel | None = None,
-    critic: TwinCritic | None = None,
-    policy_kind: str = "consistency",
-    name: str = "cpig",
-) -> Algorithm:
-    """CPIG's learner with the policy class `policy_kind` (`policies.make_policy`); `policy` and `critic`
-    replace the ones the config names (tests pass hand-made ones; a critic gives `init`, `apply` -> [2, ...]
-    and `apply_first` -> Q_beta1 alone, as `critics.TwinCritic`). The steps are this module's functions,
-    bound here to the networks (`make_nets`)."""
-    nets = make_nets(
-        config,
-        env,
-        use_intention=use_intention,
-        use_reference=use_reference,
-        policy=policy,
-        critic=critic,
-        policy_kind=policy_kind,
-    )
+def make_cpig(config: Config, env: MultiAgentEnv, *, name: str = "cpig", **variant) -> Algorithm:
+    """CPIG's learner: this module's steps bound to the networks `make_nets(config, env, **variant)` builds
+    (`variant`: `use_intention`, `use_reference`, `policy_kind`, or hand-made `policy` / `critic`, which
+    replace the ones the config names; a critic gives `init`, `apply` -> [2, ...] and `apply_first` ->
+    Q_beta1 alone, as `critics.TwinCritic`)."""
+    nets = make_nets(config, env, **variant)
     bind = lambda f: functools.partial(f, nets)  # noqa: E731
     return Algorithm(
         name=name,
