@@ -363,6 +363,11 @@ def plan_part(cell: Cell, scale: Scale, args: argparse.Namespace) -> Cell:
             f"refused: {cell.whole} is an unfinished run of the whole cell; resume it without --first-seed"
         )
         return cell
+    config = cell.whole / "config.json"
+    if config.exists() and "parts" not in json.loads(config.read_text()):
+        cell.action = "stale"  # merging would replace its log.txt and sessions: parts extend part-made cells
+        cell.status = f"refused: {cell.whole} was made in one run, not in seed parts; move it away first"
+        return cell
     plan_cell(cell, scale, args)
     if cell.action == "skip" and (cell.dir / "metrics.csv").exists():
         merge_part(cell, scale)

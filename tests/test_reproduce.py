@@ -318,6 +318,9 @@ def test_a_cell_made_in_seed_parts_equals_the_cell_made_at_once(tmp_path, capsys
             "summary.json",
         ]
     assert "seeds_0-0/log.txt" in (cell / "log.txt").read_text()
+    # a cell made in one run is not extended by parts (its log and sessions would be replaced)
+    assert reproduce.main([*base, "--out", str(whole), "--first-seed", "2", "--seeds", "1"]) == 0
+    assert "was made in one run, not in seed parts" in capsys.readouterr().out
 
 
 def test_a_seed_part_with_other_settings_is_not_merged(tmp_path):
