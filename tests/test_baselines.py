@@ -301,6 +301,35 @@ def test_hasac_temperatures_move_and_target_entropy_uses_true_action_size():
     np.testing.assert_allclose(np.abs(np.asarray(new.log_alpha - learner.log_alpha)), 3e-4, rtol=1e-2)
 
 
+def test_hasac_steps_alone_touch_only_their_own_parts():
+    """HASAC's module-level steps one at a time: the critic step moves the critic only (its target waits
+    for `update`'s polyak step); the sequential actor step moves the actors and the temperatures, not the
+    critics."""
+    env = ToyEnv()
+    config = Config(algo="hasac", **SMALL)
+    nets, hp = hasac.make_nets(config, env), make_hparams(config)
+    batch = replay_batch(env)
+    learner = hasac.init(nets, jax.random.key(0), hp)
+    next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)
+    next_actions, next_log_prob = nets.sample_all(learner.actor, next_obs, jax.random.key(1))
+    after_critic, loss = jax.jit(functools.partial(hasac.update_critic, nets))(
+        learner, batch, next_actions, next_log_prob, hp
+    )
+    assert np.isfinite(float(loss)) and changed(after_critic.critic, learner.critic)
+    for field in ("actor", "critic_target", "log_alpha", "critic_log_alpha"):
+        assert not changed(getattr(after_critic, field), getattr(learner, field)), field
+    joint = jnp.swapaxes(
+        nets.sample_all(learner.actor, jnp.swapaxes(batch.obs, 0, 1), jax.random.key(2))[0], 0, 1
+    )
+    step = jax.jit(functools.partial(hasac.update_actors, nets))
+    after, metrics = step(after_critic, batch, joint, jax.random.key(3), jax.random.key(4), hp)
+    for field in ("actor", "log_alpha", "critic_log_alpha"):
+        assert changed(getattr(after, field), getattr(after_critic, field)), field
+    for field in ("critic", "critic_target"):
+        assert not changed(getattr(after, field), getattr(after_critic, field)), field
+    assert set(metrics) == {"actor_loss", "q_mean", "entropy"}
+
+
 # ---------------------------------------------------------------- MAPPO
 
 

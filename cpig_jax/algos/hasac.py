@@ -18,8 +18,10 @@ observation of the history as input.
 
 from __future__ import annotations
 
+import functools
 import math
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +34,7 @@ from cpig_jax.algos.hatd3 import make_harl_critic
 from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.algos.sequential import HARL_COMMON, HARL_SETTINGS, random_order, sequential_update
 from cpig_jax.buffer import Batch
+from cpig_jax.critics import TwinCritic
 from cpig_jax.nn import MLP
 from cpig_jax.optim import adam, init_opt, tree_ema
 from cpig_jax.policies import STD_DRAWS, STD_METRICS, STD_STATES, action_std
@@ -116,155 +119,202 @@ def make_gaussian_actor(
     return net.init, apply
 
 
-def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
-    """HASAC behind the `Algorithm` interface.
+class HASACNets(NamedTuple):
+    """The networks, optimisers and env sizes a HASAC learner's steps need (`make_nets`); every step below
+    takes it first, so a test can call one step on a hand-made batch."""
 
-    Long because it is a factory (Brax's pattern): short closures that bind the static settings and the
-    env's sizes, none long itself, returned as one bundle of pure functions."""
-    n_agents, obs_dim, act_dim = env.n_agents, env.obs_dim, env.act_dim
-    action_mask = jnp.asarray(env.action_mask)
-    target_entropy = -jnp.asarray(env.act_sizes, jnp.float32)  # -|A_i|: the agent's TRUE action size
-    joint_target_entropy = -float(sum(env.act_sizes))
-    actor_init, gaussian = make_gaussian_actor(
-        config.harl_hidden, act_dim, config.hasac_log_std_min, config.hasac_log_std_max, config.feature_norm
-    )
-    critic = make_harl_critic(config)
-    alpha_tx = optax.adam(config.hasac_alpha_lr)
+    config: Config
+    actor_init: Callable  # (key, obs) -> one agent's actor params
+    gaussian: Callable  # (params, obs) -> (mean, clipped log-std)
+    critic: TwinCritic
+    alpha_tx: optax.GradientTransformation  # Adam on log alpha
+    action_mask: jax.Array  # [n_agents, act_dim]
+    target_entropy: jax.Array  # [n_agents]: -|A_i|, each agent's TRUE action size
+    joint_target_entropy: float  # the critic temperature's target: -sum |A_i|
+    n_agents: int
+    obs_dim: int
+    act_dim: int
+    state_dim: int
 
-    def sample(params, obs, mask, key):
-        mean, log_std = gaussian(params, obs)
+    def sample(self, params, obs, mask, key):
+        """One agent's squashed-Gaussian (action, log-prob)."""
+        mean, log_std = self.gaussian(params, obs)
         return squashed_gaussian_sample(mean, log_std, jax.random.normal(key, mean.shape), mask)
 
-    def sample_all(actor, obs, key):
+    def sample_all(self, actor, obs, key):
         """Every agent's (action [n_agents, ..., A], log-prob [n_agents, ...]) at obs [n_agents, ..., o]."""
-        return jax.vmap(sample)(actor, obs, action_mask, jax.random.split(key, n_agents))
+        return jax.vmap(self.sample)(actor, obs, self.action_mask, jax.random.split(key, self.n_agents))
 
-    def init(key: jax.Array, hp: HParams) -> HASACLearner:
-        actor_key, critic_key = jax.random.split(key)
-        actor = jax.vmap(lambda k: actor_init(k, jnp.zeros((1, obs_dim))))(
-            jax.random.split(actor_key, n_agents)
-        )
-        critic_params = critic.init(
-            critic_key, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n_agents, act_dim))
-        )
-        log_alpha = jnp.full((n_agents,), math.log(config.hasac_alpha_init), jnp.float32)
-        critic_log_alpha = jnp.asarray(math.log(config.hasac_alpha_init), jnp.float32)
-        return HASACLearner(
-            actor=actor,
-            critic=critic_params,
-            critic_target=critic_params,
-            log_alpha=log_alpha,
-            critic_log_alpha=critic_log_alpha,
-            actor_opt=jax.vmap(lambda p: init_opt(OPTIMIZER, p, hp.actor_lr))(actor),
-            critic_opt=init_opt(OPTIMIZER, critic_params, hp.critic_lr),
-            alpha_opt=jax.vmap(alpha_tx.init)(log_alpha),
-            critic_alpha_opt=alpha_tx.init(critic_log_alpha),
-        )
 
-    def act(
-        learner: HASACLearner,
-        obs_history: jax.Array,
-        global_state: jax.Array,
-        key: jax.Array,
-        hp: HParams,
-        explore: bool,
-    ) -> jax.Array:
-        del global_state  # decentralised acting; no critic-based action selection
-        obs = obs_history[:, -1]
-        if explore:
-            return sample_all(learner.actor, obs, key)[0]
-        mean, _ = jax.vmap(gaussian)(learner.actor, obs)
-        return jnp.tanh(mean) * action_mask  # deterministic evaluation: the mode's squashed mean
+def make_nets(config: Config, env: MultiAgentEnv) -> HASACNets:
+    actor_init, gaussian = make_gaussian_actor(
+        config.harl_hidden,
+        env.act_dim,
+        config.hasac_log_std_min,
+        config.hasac_log_std_max,
+        config.feature_norm,
+    )
+    return HASACNets(
+        config=config,
+        actor_init=actor_init,
+        gaussian=gaussian,
+        critic=make_harl_critic(config),
+        alpha_tx=optax.adam(config.hasac_alpha_lr),
+        action_mask=jnp.asarray(env.action_mask),
+        target_entropy=-jnp.asarray(env.act_sizes, jnp.float32),
+        joint_target_entropy=-float(sum(env.act_sizes)),
+        n_agents=env.n_agents,
+        obs_dim=env.obs_dim,
+        act_dim=env.act_dim,
+        state_dim=env.state_dim,
+    )
 
-    def update_critic(learner: HASACLearner, batch: Batch, next_actions, next_log_prob, hp: HParams):
-        """`next_actions`, `next_log_prob`: the current policies' sample at the observations m steps ahead
-        ([n_agents, B, A], [n_agents, B]; `update` draws them)."""
-        next_q = critic.apply(
-            learner.critic_target, batch.nstep_global_state, jnp.swapaxes(next_actions, 0, 1)
-        )
-        alpha_c = jnp.exp(learner.critic_log_alpha)
-        target = soft_td_target(
-            batch.nstep_reward, batch.nstep_discount, next_q, jnp.sum(next_log_prob, 0), alpha_c
-        )
-        loss_fn = lambda p: losses.critic_loss(critic.apply(p, batch.global_state, batch.actions), target)
-        loss, grads = jax.value_and_grad(loss_fn)(learner.critic)
-        updates, opt = OPTIMIZER.update(grads, learner.critic_opt, learner.critic)
-        return learner.replace(critic=jax.tree.map(jnp.add, learner.critic, updates), critic_opt=opt), loss
 
-    def update_actors(learner: HASACLearner, batch: Batch, joint, order_key, step_key, hp: HParams):
-        """HARL's sequential soft policy updates, each followed by that agent's temperature step.
-        `joint`: [B, n_agents, A], the current policies' sample at the batch's observations."""
-        obs = jnp.swapaxes(batch.obs, 0, 1)  # [n_agents, B, obs_dim]
-        tx = OPTIMIZER
-
-        def agent_step(i, agent_state, joint_actions, k):
-            params, opt, log_alpha, alpha_opt = agent_state
-            loss_key, resample_key = jax.random.split(k)
-
-            def loss_fn(p):
-                own, log_prob = sample(p, obs[i], action_mask[i], loss_key)
-                q = critic.apply(learner.critic, batch.global_state, joint_actions.at[:, i].set(own))
-                return soft_actor_loss(jnp.min(q, axis=0), log_prob, jnp.exp(log_alpha)), (log_prob, q)
-
-            (loss, (log_prob, q)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-            updates, opt = tx.update(grads, opt, params)
-            params = jax.tree.map(jnp.add, params, updates)
-            alpha_grad = jax.grad(temperature_loss)(log_alpha, log_prob, target_entropy[i])
-            alpha_update, alpha_opt = alpha_tx.update(alpha_grad, alpha_opt, log_alpha)
-            new_action, _ = sample(params, obs[i], action_mask[i], resample_key)
-            metrics = {"actor_loss": loss, "q_mean": jnp.mean(q), "log_prob": log_prob}
-            return (params, opt, log_alpha + alpha_update, alpha_opt), new_action, metrics
-
-        order = random_order(order_key, n_agents, config.harl_fixed_order)
-        states = (learner.actor, learner.actor_opt, learner.log_alpha, learner.alpha_opt)
-        states, _, metrics = sequential_update(
-            order, states, joint, agent_step, jax.random.split(step_key, n_agents)
-        )
-        actor, actor_opt, log_alpha, alpha_opt = states
-        # The critic's joint temperature, from the log-probs each agent had at its own step (as HARL).
-        joint_log_prob = jnp.sum(metrics["log_prob"], axis=0)
-        c_grad = jax.grad(temperature_loss)(learner.critic_log_alpha, joint_log_prob, joint_target_entropy)
-        c_update, c_opt = alpha_tx.update(c_grad, learner.critic_alpha_opt, learner.critic_log_alpha)
-        learner = learner.replace(
-            actor=actor, actor_opt=actor_opt, log_alpha=log_alpha, alpha_opt=alpha_opt,
-            critic_log_alpha=learner.critic_log_alpha + c_update, critic_alpha_opt=c_opt,
-        )  # fmt: skip
-        entropy = -jnp.mean(metrics["log_prob"])
-        return learner, {"actor_loss": jnp.mean(metrics["actor_loss"]), "q_mean": jnp.mean(metrics["q_mean"]),
-                         "entropy": entropy}  # fmt: skip
-
-    def sampled_action_std(learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams) -> dict:
-        """The std of the exploring actions (`policies.action_std`, as CPIG logs it): STD_DRAWS fresh
-        squashed-Gaussian samples tanh(mean + std z) at each of the batch's first STD_STATES observations,
-        averaged over states, agents and the agents' real action dims. HASAC explores with that sample
-        alone (no added noise, no clip beyond tanh), so `action_std_total` is the same number."""
-        obs = jnp.swapaxes(batch.obs[:STD_STATES], 0, 1)  # [n_agents, S, obs_dim]
-        std = action_std(lambda k: sample_all(learner.actor, obs, k)[0], key, STD_DRAWS, action_mask[:, None])
-        return {"action_std_z": std, "action_std_total": std}
-
-    def update(learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams):
-        critic_key, actor_key = jax.random.split(key)
-        init_key, order_key, step_key = jax.random.split(actor_key, 3)
-        # The critic step leaves the actors as they are, so the bootstrap sample (next observations) and
-        # the sequential update's starting joint action (the batch's observations) are one batched call:
-        # a kernel each instead of two. Each half keeps its own key, so the draws are the same as apart.
-        next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
-        obs = jnp.stack([next_obs, jnp.swapaxes(batch.obs, 0, 1)])
-        actions, log_prob = jax.vmap(sample_all, in_axes=(None, 0, 0))(
-            learner.actor, obs, jnp.stack([critic_key, init_key])
-        )
-        learner, critic_loss = update_critic(learner, batch, actions[0], log_prob[0], hp)
-        joint = jnp.swapaxes(actions[1], 0, 1)  # [B, n_agents, A]
-        learner, metrics = update_actors(learner, batch, joint, order_key, step_key, hp)
-        learner = learner.replace(critic_target=tree_ema(learner.critic_target, learner.critic, 1.0 - hp.tau))
-        metrics.update(critic_loss=critic_loss, alpha=jnp.mean(jnp.exp(learner.log_alpha)),
-                       critic_alpha=jnp.exp(learner.critic_log_alpha))  # fmt: skip
-        return learner, metrics
-
+def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
+    """HASAC behind the `Algorithm` interface: this module's steps bound to the networks (`make_nets`)."""
+    nets = make_nets(config, env)
+    bind = lambda f: functools.partial(f, nets)  # noqa: E731
     return Algorithm(
-        name="hasac", init=init, act=act, update=update, metric_names=METRICS,
-        behaviour_metrics=sampled_action_std,
+        name="hasac", init=bind(init), act=bind(act), update=bind(update), metric_names=METRICS,
+        behaviour_metrics=bind(sampled_action_std),
     )  # fmt: skip
+
+
+def init(nets: HASACNets, key: jax.Array, hp: HParams) -> HASACLearner:
+    config, n_agents = nets.config, nets.n_agents
+    actor_key, critic_key = jax.random.split(key)
+    actor = jax.vmap(lambda k: nets.actor_init(k, jnp.zeros((1, nets.obs_dim))))(
+        jax.random.split(actor_key, n_agents)
+    )
+    critic_params = nets.critic.init(
+        critic_key, jnp.zeros((1, nets.state_dim)), jnp.zeros((1, n_agents, nets.act_dim))
+    )
+    log_alpha = jnp.full((n_agents,), math.log(config.hasac_alpha_init), jnp.float32)
+    critic_log_alpha = jnp.asarray(math.log(config.hasac_alpha_init), jnp.float32)
+    return HASACLearner(
+        actor=actor,
+        critic=critic_params,
+        critic_target=critic_params,
+        log_alpha=log_alpha,
+        critic_log_alpha=critic_log_alpha,
+        actor_opt=jax.vmap(lambda p: init_opt(OPTIMIZER, p, hp.actor_lr))(actor),
+        critic_opt=init_opt(OPTIMIZER, critic_params, hp.critic_lr),
+        alpha_opt=jax.vmap(nets.alpha_tx.init)(log_alpha),
+        critic_alpha_opt=nets.alpha_tx.init(critic_log_alpha),
+    )
+
+
+def act(
+    nets: HASACNets,
+    learner: HASACLearner,
+    obs_history: jax.Array,
+    global_state: jax.Array,
+    key: jax.Array,
+    hp: HParams,
+    explore: bool,
+) -> jax.Array:
+    del global_state  # decentralised acting; no critic-based action selection
+    obs = obs_history[:, -1]
+    if explore:
+        return nets.sample_all(learner.actor, obs, key)[0]
+    mean, _ = jax.vmap(nets.gaussian)(learner.actor, obs)
+    return jnp.tanh(mean) * nets.action_mask  # deterministic evaluation: the mode's squashed mean
+
+
+def update_critic(
+    nets: HASACNets, learner: HASACLearner, batch: Batch, next_actions, next_log_prob, hp: HParams
+):
+    """`next_actions`, `next_log_prob`: the current policies' sample at the observations m steps ahead
+    ([n_agents, B, A], [n_agents, B]; `update` draws them)."""
+    critic = nets.critic
+    next_q = critic.apply(learner.critic_target, batch.nstep_global_state, jnp.swapaxes(next_actions, 0, 1))
+    alpha_c = jnp.exp(learner.critic_log_alpha)
+    target = soft_td_target(
+        batch.nstep_reward, batch.nstep_discount, next_q, jnp.sum(next_log_prob, 0), alpha_c
+    )
+    loss_fn = lambda p: losses.critic_loss(critic.apply(p, batch.global_state, batch.actions), target)  # noqa: E731
+    loss, grads = jax.value_and_grad(loss_fn)(learner.critic)
+    updates, opt = OPTIMIZER.update(grads, learner.critic_opt, learner.critic)
+    return learner.replace(critic=jax.tree.map(jnp.add, learner.critic, updates), critic_opt=opt), loss
+
+
+def update_actors(
+    nets: HASACNets, learner: HASACLearner, batch: Batch, joint, order_key, step_key, hp: HParams
+):
+    """HARL's sequential soft policy updates, each followed by that agent's temperature step.
+    `joint`: [B, n_agents, A], the current policies' sample at the batch's observations."""
+    obs = jnp.swapaxes(batch.obs, 0, 1)  # [n_agents, B, obs_dim]
+    mask, alpha_tx = nets.action_mask, nets.alpha_tx
+
+    def agent_step(i, agent_state, joint_actions, k):
+        params, opt, log_alpha, alpha_opt = agent_state
+        loss_key, resample_key = jax.random.split(k)
+
+        def loss_fn(p):
+            own, log_prob = nets.sample(p, obs[i], mask[i], loss_key)
+            q = nets.critic.apply(learner.critic, batch.global_state, joint_actions.at[:, i].set(own))
+            return soft_actor_loss(jnp.min(q, axis=0), log_prob, jnp.exp(log_alpha)), (log_prob, q)
+
+        (loss, (log_prob, q)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt = OPTIMIZER.update(grads, opt, params)
+        params = jax.tree.map(jnp.add, params, updates)
+        alpha_grad = jax.grad(temperature_loss)(log_alpha, log_prob, nets.target_entropy[i])
+        alpha_update, alpha_opt = alpha_tx.update(alpha_grad, alpha_opt, log_alpha)
+        new_action, _ = nets.sample(params, obs[i], mask[i], resample_key)
+        metrics = {"actor_loss": loss, "q_mean": jnp.mean(q), "log_prob": log_prob}
+        return (params, opt, log_alpha + alpha_update, alpha_opt), new_action, metrics
+
+    order = random_order(order_key, nets.n_agents, nets.config.harl_fixed_order)
+    states = (learner.actor, learner.actor_opt, learner.log_alpha, learner.alpha_opt)
+    states, _, metrics = sequential_update(
+        order, states, joint, agent_step, jax.random.split(step_key, nets.n_agents)
+    )
+    actor, actor_opt, log_alpha, alpha_opt = states
+    # The critic's joint temperature, from the log-probs each agent had at its own step (as HARL).
+    joint_log_prob = jnp.sum(metrics["log_prob"], axis=0)
+    c_grad = jax.grad(temperature_loss)(learner.critic_log_alpha, joint_log_prob, nets.joint_target_entropy)
+    c_update, c_opt = alpha_tx.update(c_grad, learner.critic_alpha_opt, learner.critic_log_alpha)
+    learner = learner.replace(
+        actor=actor, actor_opt=actor_opt, log_alpha=log_alpha, alpha_opt=alpha_opt,
+        critic_log_alpha=learner.critic_log_alpha + c_update, critic_alpha_opt=c_opt,
+    )  # fmt: skip
+    entropy = -jnp.mean(metrics["log_prob"])
+    return learner, {"actor_loss": jnp.mean(metrics["actor_loss"]), "q_mean": jnp.mean(metrics["q_mean"]),
+                     "entropy": entropy}  # fmt: skip
+
+
+def sampled_action_std(
+    nets: HASACNets, learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams
+) -> dict:
+    """The std of the exploring actions (`policies.action_std`, as CPIG logs it): STD_DRAWS fresh
+    squashed-Gaussian samples tanh(mean + std z) at each of the batch's first STD_STATES observations,
+    averaged over states, agents and the agents' real action dims. HASAC explores with that sample
+    alone (no added noise, no clip beyond tanh), so `action_std_total` is the same number."""
+    obs = jnp.swapaxes(batch.obs[:STD_STATES], 0, 1)  # [n_agents, S, obs_dim]
+    draw = lambda k: nets.sample_all(learner.actor, obs, k)[0]  # noqa: E731
+    std = action_std(draw, key, STD_DRAWS, nets.action_mask[:, None])
+    return {"action_std_z": std, "action_std_total": std}
+
+
+def update(nets: HASACNets, learner: HASACLearner, batch: Batch, key: jax.Array, hp: HParams):
+    """The critic step, the sequential actor and temperature steps, then the target critic's polyak step."""
+    critic_key, actor_key = jax.random.split(key)
+    init_key, order_key, step_key = jax.random.split(actor_key, 3)
+    # The critic step leaves the actors as they are, so the bootstrap sample (next observations) and
+    # the sequential update's starting joint action (the batch's observations) are one batched call:
+    # a kernel each instead of two. Each half keeps its own key, so the draws are the same as apart.
+    next_obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)  # [n_agents, B, obs_dim] at t+m
+    obs = jnp.stack([next_obs, jnp.swapaxes(batch.obs, 0, 1)])
+    actions, log_prob = jax.vmap(nets.sample_all, in_axes=(None, 0, 0))(
+        learner.actor, obs, jnp.stack([critic_key, init_key])
+    )
+    learner, critic_loss = update_critic(nets, learner, batch, actions[0], log_prob[0], hp)
+    joint = jnp.swapaxes(actions[1], 0, 1)  # [B, n_agents, A]
+    learner, metrics = update_actors(nets, learner, batch, joint, order_key, step_key, hp)
+    learner = learner.replace(critic_target=tree_ema(learner.critic_target, learner.critic, 1.0 - hp.tau))
+    metrics.update(critic_loss=critic_loss, alpha=jnp.mean(jnp.exp(learner.log_alpha)),
+                   critic_alpha=jnp.exp(learner.critic_log_alpha))  # fmt: skip
+    return learner, metrics
 
 
 def _check_log_std(config: Config) -> None:
