@@ -26,10 +26,12 @@ Three optional hooks cost nothing when left None:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 
 from cpig_jax.types import Batch, Trajectory  # noqa: F401  (re-exported: the learners' input types)
 
@@ -54,3 +56,22 @@ class Algorithm(NamedTuple):
     episode_start: Callable[..., Any] | None = None
     observe: Callable[..., Any] | None = None
     behaviour_metrics: Callable[..., dict[str, jax.Array]] | None = None
+
+
+def bind_steps(nets: Any, name: str, metric_names: tuple[str, ...], **steps: Callable | None) -> Algorithm:
+    """An `Algorithm` of module-level steps `f(nets, ...)`, each bound to `nets` (the learner's networks
+    and static settings; CPIG's `CPIGNets`, HATD3's `HATD3Nets`, ...). `steps`: Algorithm's function
+    fields (`init`, `act`, `update`, hooks); None stays None."""
+    bound = {k: None if f is None else functools.partial(f, nets) for k, f in steps.items()}
+    return Algorithm(name=name, metric_names=metric_names, **bound)
+
+
+def env_sizes(env: Any) -> dict[str, Any]:
+    """The env's sizes and action mask, as the learners' networks tuples hold them (`**env_sizes(env)`)."""
+    return dict(
+        action_mask=jnp.asarray(env.action_mask),
+        n_agents=env.n_agents,
+        obs_dim=env.obs_dim,
+        act_dim=env.act_dim,
+        state_dim=env.state_dim,
+    )

@@ -25,7 +25,7 @@ import optax
 from flax import struct
 
 from cpig_jax import intention, losses
-from cpig_jax.algos.base import Algorithm
+from cpig_jax.algos.base import Algorithm, bind_steps, env_sizes
 from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.buffer import Batch
 from cpig_jax.critics import TwinCritic, make_twin_critic
@@ -134,11 +134,7 @@ def make_nets(
         encoder=intention.HistoryEncoder(code_dim=config.code_dim, hidden=config.encoder_hidden),
         decoder=intention.StateDecoder(state_dim=env.state_dim, hidden=tuple(config.decoder_hidden)),
         tx=adam(config.grad_clip),
-        action_mask=jnp.asarray(env.action_mask),
-        n_agents=env.n_agents,
-        obs_dim=env.obs_dim,
-        act_dim=env.act_dim,
-        state_dim=env.state_dim,
+        **env_sizes(env),
         use_intention=use_intention,
         use_reference=use_reference,
         n_eval=n_eval,
@@ -151,16 +147,8 @@ def make_cpig(config: Config, env: MultiAgentEnv, *, name: str = "cpig", **varia
     (`variant`: `use_intention`, `use_reference`, `policy_kind`, or hand-made `policy` / `critic`, which
     replace the ones the config names; a critic gives `init`, `apply` -> [2, ...] and `apply_first` ->
     Q_beta1 alone, as `critics.TwinCritic`)."""
-    nets = make_nets(config, env, **variant)
-    bind = lambda f: functools.partial(f, nets)  # noqa: E731
-    return Algorithm(
-        name=name,
-        init=bind(init),
-        act=bind(act),
-        update=bind(update),
-        metric_names=METRICS,
-        behaviour_metrics=bind(behaviour_std),
-    )
+    steps = dict(init=init, act=act, update=update, behaviour_metrics=behaviour_std)
+    return bind_steps(make_nets(config, env, **variant), name, METRICS, **steps)
 
 
 def over_agents(f, *axes):

@@ -18,7 +18,6 @@ observation of the history as input.
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple
@@ -29,7 +28,7 @@ import optax
 from flax import struct
 
 from cpig_jax import losses
-from cpig_jax.algos.base import Algorithm
+from cpig_jax.algos.base import Algorithm, bind_steps, env_sizes
 from cpig_jax.algos.hatd3 import make_harl_critic
 from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.algos.sequential import HARL_COMMON, HARL_SETTINGS, random_order, sequential_update
@@ -160,24 +159,16 @@ def make_nets(config: Config, env: MultiAgentEnv) -> HASACNets:
         gaussian=gaussian,
         critic=make_harl_critic(config),
         alpha_tx=optax.adam(config.hasac_alpha_lr),
-        action_mask=jnp.asarray(env.action_mask),
         target_entropy=-jnp.asarray(env.act_sizes, jnp.float32),
         joint_target_entropy=-float(sum(env.act_sizes)),
-        n_agents=env.n_agents,
-        obs_dim=env.obs_dim,
-        act_dim=env.act_dim,
-        state_dim=env.state_dim,
+        **env_sizes(env),
     )
 
 
 def make_hasac(config: Config, env: MultiAgentEnv) -> Algorithm:
     """HASAC behind the `Algorithm` interface: this module's steps bound to the networks (`make_nets`)."""
-    nets = make_nets(config, env)
-    bind = lambda f: functools.partial(f, nets)  # noqa: E731
-    return Algorithm(
-        name="hasac", init=bind(init), act=bind(act), update=bind(update), metric_names=METRICS,
-        behaviour_metrics=bind(sampled_action_std),
-    )  # fmt: skip
+    steps = dict(init=init, act=act, update=update, behaviour_metrics=sampled_action_std)
+    return bind_steps(make_nets(config, env), "hasac", METRICS, **steps)
 
 
 def init(nets: HASACNets, key: jax.Array, hp: HParams) -> HASACLearner:

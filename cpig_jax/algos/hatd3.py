@@ -14,7 +14,6 @@ clips none off-policy), the last observation of the history as input.
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple
@@ -24,7 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from cpig_jax import losses
-from cpig_jax.algos.base import Algorithm
+from cpig_jax.algos.base import Algorithm, bind_steps, env_sizes
 from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.algos.sequential import HARL_COMMON, HARL_SETTINGS, random_order, sequential_update
 from cpig_jax.buffer import Batch
@@ -119,19 +118,13 @@ def make_nets(config: Config, env: MultiAgentEnv) -> HATD3Nets:
         actor_init=actor_init,
         policy=policy,
         critic=make_harl_critic(config),
-        action_mask=jnp.asarray(env.action_mask),
-        n_agents=env.n_agents,
-        obs_dim=env.obs_dim,
-        act_dim=env.act_dim,
-        state_dim=env.state_dim,
+        **env_sizes(env),
     )
 
 
 def make_hatd3(config: Config, env: MultiAgentEnv) -> Algorithm:
     """HATD3 behind the `Algorithm` interface: this module's steps bound to the networks (`make_nets`)."""
-    nets = make_nets(config, env)
-    bind = lambda f: functools.partial(f, nets)  # noqa: E731
-    return Algorithm(name="hatd3", init=bind(init), act=bind(act), update=bind(update), metric_names=METRICS)
+    return bind_steps(make_nets(config, env), "hatd3", METRICS, init=init, act=act, update=update)
 
 
 def init(nets: HATD3Nets, key: jax.Array, hp: HParams) -> HATD3Learner:
