@@ -424,9 +424,7 @@ def merge_part(part: Cell, scale: Scale) -> None:
     outputs.MetricsCSV(whole / "metrics.csv", header).rewrite(rows)
     outputs.write_json(whole / "summary.json", outputs.summarize(rows, sweep_keys))
     outputs.write_json(whole / "config.json", merged)
-    title = f"{part.task} ({part.reward}), {part.algo}"
-    title = f"{scale.label}: {title}" if scale.label else title
-    outputs.plot_curve(rows, sweep_keys, whole / "curve.png", title)
+    outputs.plot_curve(rows, sweep_keys, whole / "curve.png", curve_title(part, scale))
     part_dirs = [part_dir(whole, q["seeds"][0], len(q["seeds"])) for q in parts]
     logs = "\n".join(
         f"seeds {q['seeds'][0]}-{q['seeds'][-1]}: {d.name}/log.txt"
@@ -599,7 +597,7 @@ def after_cell(cell: Cell, scale: Scale, run: Running, rc: int, device: dict, ar
         cell.status = "done"
         if not args.keep_checkpoints:
             shutil.rmtree(cell.dir / "checkpoints", ignore_errors=True)
-        if scale.label:
+        if scale.label and cell.whole is None:  # a part's curve is replotted over the whole cell by the merge
             relabel_curve(cell, scale)
     elif rc in (130, 143) or rc < 0:  # stopped by a signal: resumable from its last checkpoint
         cell.status = f"stopped at step {last_step(cell.dir) or 0:,} (resumable)"
@@ -616,8 +614,13 @@ def relabel_curve(cell: Cell, scale: Scale) -> None:
 
     rows = rr.read_cell(cell.dir)
     if rows:
-        title = f"{scale.label}: {cell.task} ({cell.reward}), {cell.algo}"
-        outputs.plot_curve(rows, rr.sweep_keys_of(rows), cell.dir / "curve.png", title)
+        outputs.plot_curve(rows, rr.sweep_keys_of(rows), cell.dir / "curve.png", curve_title(cell, scale))
+
+
+def curve_title(cell: Cell, scale: Scale) -> str:
+    """A cell's curve.png title: task, reward, method, after the results set's label if it has one."""
+    title = f"{cell.task} ({cell.reward}), {cell.algo}"
+    return f"{scale.label}: {title}" if scale.label else title
 
 
 class Stop:
