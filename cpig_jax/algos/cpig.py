@@ -151,9 +151,9 @@ def make_cpig(config: Config, env: MultiAgentEnv, *, name: str = "cpig", **varia
     return bind_steps(make_nets(config, env, **variant), name, METRICS, **steps)
 
 
-def over_agents(f, *axes):
-    """`f` vmapped over a leading agent axis (of every argument, or of those `axes` name)."""
-    return jax.vmap(f, in_axes=axes or 0)
+def over_agents(f):
+    """`f` vmapped over a leading agent axis of every argument."""
+    return jax.vmap(f)
 
 
 def split_each(keys: jax.Array, n: int) -> jax.Array:
