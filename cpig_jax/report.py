@@ -140,7 +140,6 @@ def return_factor(run: RunDir, return_scale: str) -> float:
     return returns.return_factor(config["env"], env.n_agents, return_scale)
 
 
-
 def seeds_text(n: int) -> str:
     return "1 seed" if n == 1 else f"{n} seeds"
 
