@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 
 install: system-packages $(STAMP)
 
-# System packages outside pip: OSMesa for MuJoCo's offscreen renderer on a CPU machine (`cpig_jax.render`;
+# System packages outside pip: OSMesa for MuJoCo's offscreen renderer on a CPU machine (`cpig_jax.viz.render`;
 # a GPU machine uses EGL, libegl1) and Chromium for the page tests (Brax viewer, report). Installed with
 # apt-get when missing and this is root on Debian/Ubuntu; otherwise the command to run is printed, and the
 # tests that need them are skipped (under CI=true they fail instead).

@@ -41,10 +41,10 @@ if __package__ in (None, ""):  # run as a file: import this checkout's `envs`, `
     sys.path.insert(0, str(ROOT))
 
 import envs  # noqa: E402
-from cpig_jax import cli_config  # noqa: E402
 from cpig_jax.algos import make_algorithm, registry  # noqa: E402
-from cpig_jax.config import Config, make_hparams, paper_config, validate  # noqa: E402
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams  # noqa: E402
+from cpig_jax.core.config import Config, make_hparams, paper_config, validate  # noqa: E402
+from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams  # noqa: E402
+from cpig_jax.runs import spec as run_spec  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------------------
 # Shared: timing, solver settings, the report's header, writing the report
@@ -460,7 +460,8 @@ def run_init(args: argparse.Namespace) -> list[str]:
 
     MAPPO and MAT initialise their layers orthogonally. flax's initializer runs a batched LAPACK QR per
     layer, which on a 2-core CPU can deadlock XLA's intra-op thread pool (docs/running.md, "Fixed
-    problem"); `cpig_jax.nn.orthogonal`, which they use now, orthonormalises by Gram-Schmidt instead. Each
+    problem"); `cpig_jax.nets.mlp.orthogonal`, which they use now, orthonormalises by Gram-Schmidt instead.
+    Each
     measurement runs in its own child process with a time limit, so a hung init is reported as such
     instead of stopping the benchmark (this process never starts a jax backend). Settings:
     `paper_config(env, algo)`, all seeds vmapped in one init."""
@@ -533,14 +534,14 @@ def warmed_up(config: Config, n_seeds: int, devices: int = 1):
     """The trainer for `config` and the state of seeds 0..n_seeds-1 after the random warm-up chunks.
 
     The buffer then holds at least one batch, so the next chunk can learn. `devices` > 1 shards the seeds
-    over that many local devices (cpig_jax.sharding, as `run.py --devices`).
+    over that many local devices (cpig_jax.core.sharding, as `run.py --devices`).
     """
     env = envs.make(config.env, config.reward, **config.env_kwargs)
     trainer = make_trainer(config, env)
     hparams = stack_hparams([make_hparams(config)] * n_seeds)
     keys = seed_keys(list(range(n_seeds)))
     if devices > 1:
-        from cpig_jax import sharding
+        from cpig_jax.core import sharding
 
         mesh = sharding.run_mesh(devices)
         trainer = sharding.sharded_trainer(trainer, mesh)
@@ -554,7 +555,7 @@ def warmed_up(config: Config, n_seeds: int, devices: int = 1):
 def time_training(config: Config, n_seeds: int, repeats: int, devices: int = 1) -> Timing:
     """Time one learning chunk of `config.iters_per_chunk` iterations for `n_seeds` vmapped seeds.
 
-    `devices` > 1 shards the seeds over that many local devices (cpig_jax.sharding, as `--devices`).
+    `devices` > 1 shards the seeds over that many local devices (cpig_jax.core.sharding, as `--devices`).
     """
     trainer, state = warmed_up(config, n_seeds, devices)
     start = time.perf_counter()
@@ -588,10 +589,10 @@ def parse_set(items: list[str]) -> dict:
     for item in items:
         key, _, value = item.partition("=")
         declared = registry.setting(key)
-        tp = cli_config.shared_types().get(key, declared.type if declared else None)
+        tp = run_spec.shared_types().get(key, declared.type if declared else None)
         if tp is None:
             raise SystemExit(f"--set {item}: unknown config key {key!r}")
-        out[key] = cli_config.coerce(value, tp, key)
+        out[key] = run_spec.coerce(value, tp, key)
     return out
 
 
@@ -622,7 +623,7 @@ def run_train(args: argparse.Namespace) -> list[Timing]:
             updates_per_step=args.updates_per_step,
             eval_every=eval_every,
             total_steps=10 * eval_every,
-            **cli_config.own_keys(algo, overrides),
+            **run_spec.own_keys(algo, overrides),
         )
         if "warmup_steps" not in overrides:  # fill the buffer past one batch of this algorithm's size
             config = config.replace(warmup_steps=max(eval_every, config.batch_size))
@@ -671,7 +672,7 @@ def human_bytes(n: float) -> str:
 def iteration_config(env, algo, solver, n_dm, iters, smoke):
     """Section 1's config of `algo` on `env`: batch 256, one env step + one update per iteration."""
     # Section 1 times every algorithm at batch 256 (HATD3's HARL default would be 1000).
-    smoke_sizes = cli_config.own_keys(algo, SMOKE) if smoke else {}
+    smoke_sizes = run_spec.own_keys(algo, SMOKE) if smoke else {}
     overrides = {"buffer_size": 100_000, "batch_size": 256, **smoke_sizes, "eval_episodes": 1}
     env_options = parse_solver(solver)
     if env not in MPE:
@@ -776,7 +777,7 @@ def e2e_rows(n_seeds, chunks, smoke, solver="default"):
         overrides["env_options"] = solver_options
     if smoke:
         overrides = dict(
-            cli_config.own_keys("cpig", SMOKE),
+            run_spec.own_keys("cpig", SMOKE),
             eval_every=20,
             total_steps=40,
             warmup_steps=20,
@@ -817,7 +818,7 @@ def memory_rows(n_seeds, transitions, smoke):
     rows = []
     for env_name in ("halfcheetah_6x1", "humanoid_17x1"):
         over = {
-            **(cli_config.own_keys("cpig", SMOKE) if smoke else {}),
+            **(run_spec.own_keys("cpig", SMOKE) if smoke else {}),
             "buffer_size": 2000 if smoke else transitions,
         }
         if smoke:
@@ -920,7 +921,7 @@ def run_time(args: argparse.Namespace) -> list[dict]:
        5 seeds x 1M transitions for halfcheetah_6x1 and humanoid_17x1.
     5. Scaling over devices: seed-iterations/s of CPIG for each device count in --scale-devices
        (default 1, 2, 4, ... up to the local device count) and each seed count in --scale-seeds, the seeds
-       sharded over the devices (cpig_jax.sharding, as `run.py --devices N`).
+       sharded over the devices (cpig_jax.core.sharding, as `run.py --devices N`).
 
     MuJoCo rows can be repeated per MJX solver setting (--solvers default,asset,4x4:
     ITERATIONSxLS_ITERATIONS, the envs' solver_iterations / ls_iterations options; "default" keeps each
@@ -1002,8 +1003,8 @@ def count_ops(hlo_text: str) -> dict[str, int]:
 
 def compiled_update(env_name: str, algo_name: str, n_seeds: int = 1):
     """The compiled `jax.jit(jax.vmap(algo.update))` over `n_seeds` at `time`'s section-1 config."""
-    from cpig_jax.buffer import make_replay_buffer
-    from cpig_jax.trainer import latent_shapes
+    from cpig_jax.core.buffer import make_replay_buffer
+    from cpig_jax.core.trainer import latent_shapes
 
     config = iteration_config(env_name, algo_name, "default", None, 100, False)
     env = envs.make(config.env, config.reward, **config.env_kwargs)
@@ -1068,7 +1069,7 @@ def compiled_ops(fn, *args) -> dict[str, int]:
 def chunk_census(env_name: str, algo_name: str, n_seeds: int) -> tuple[dict[str, dict[str, int]], int]:
     """Op counts of every part of one iteration of `env_name` x `algo_name` (off-policy algorithms), and
     the iteration's number of updates."""
-    from cpig_jax.types import Transition
+    from cpig_jax.core.types import Transition
 
     config = paper_config(env_name, "sparse", algo=algo_name)
     env = envs.make(config.env, config.reward, **config.env_kwargs)

@@ -2,10 +2,10 @@
 one env-step budget, the same hash for every method.
 
 The paper's claim is that CPIG explores better; CMAE exists to widen what is visited. This measures it
-directly: every state a method's rollouts visited is in its replay buffer (sized here to hold the whole
-run), and after every chunk the states so far are hashed with CMAE's default SimHash (`cpig_jax.simhash`:
-CMAE's restricted spaces, every single state entry and every consecutive pair, k = 8 bits each, the same
-hash seed for every method), counting the cells visited at least once per restricted space. Reported per
+directly: every state a method's rollouts visited is in its replay buffer (sized here to hold the whole run),
+and after every chunk the states so far are hashed with CMAE's default SimHash (`cpig_jax.algos.cmae.simhash`:
+CMAE's restricted spaces, every single state entry and every consecutive pair, k = 8 bits each, the same hash
+seed for every method), counting the cells visited at least once per restricted space. Reported per
 method: the mean over the pair spaces (in MPE the pairs are 2-D positions and velocities) and over the
 single entries, mean +- std over seeds, with the final evaluation return beside them. Warm-up (uniform
 random actions, the same number of steps for every method at a given scale) counts too: it is part of
@@ -36,11 +36,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import envs  # noqa: E402
-from cpig_jax import simhash  # noqa: E402
-from cpig_jax.algos import cmae, registry  # noqa: E402
-from cpig_jax.cli_config import resolve  # noqa: E402
-from cpig_jax.config import ConfigError, make_hparams, paper_config  # noqa: E402
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams  # noqa: E402
+from cpig_jax.algos import registry
+from cpig_jax.algos.cmae import learner as cmae  # noqa: E402
+from cpig_jax.algos.cmae import simhash  # noqa: E402
+from cpig_jax.core.config import ConfigError, make_hparams, paper_config  # noqa: E402
+from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams  # noqa: E402
+from cpig_jax.runs.spec import resolve  # noqa: E402
 from experiments.reproduce import SCALES  # noqa: E402
 
 DEFAULT_ALGOS = ("cpig", "hatd3", "hasac", "cmae", "cmaven")

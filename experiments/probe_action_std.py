@@ -28,8 +28,8 @@ if __package__ in (None, ""):
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from cpig_jax.algos.cpig import make_cpig  # noqa: E402
-from cpig_jax.config import Config, make_hparams  # noqa: E402
+from cpig_jax.algos.cpig.learner import make_cpig  # noqa: E402
+from cpig_jax.core.config import Config, make_hparams  # noqa: E402
 from tests.test_action_std import NETS, toy_batch, updates_metrics  # noqa: E402
 
 PAPER_BPLUS = dict(reference_margin=0.0, reference_baseline=False)

@@ -30,7 +30,7 @@ import jax
 if __package__ in (None, ""):  # run as a file: import this checkout's `envs`, `cpig_jax`, `experiments`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cpig_jax.config import validate  # noqa: E402
+from cpig_jax.core.config import validate  # noqa: E402
 from experiments.bench import iteration_config, warmed_up  # noqa: E402
 
 

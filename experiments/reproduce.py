@@ -47,7 +47,7 @@ if __package__ in (None, ""):  # `python experiments/reproduce.py`: make the rep
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cpig_jax.algos import registry  # noqa: E402
-from cpig_jax.cli_config import own_keys  # noqa: E402
+from cpig_jax.runs.spec import own_keys  # noqa: E402
 from envs import returns  # noqa: E402
 from experiments import reproduce_report as rr  # noqa: E402
 
@@ -379,7 +379,7 @@ def merge_part(part: Cell, scale: Scale) -> None:
     summary.json and curve.png over them all, config.json (the seeds, each part's command, device and
     versions), cell.json (every part's sessions) and a log.txt naming the parts' logs. The part's
     metrics.csv and curve.png are then removed (the cell holds its rows: each row stored once)."""
-    from cpig_jax import outputs
+    from cpig_jax.runs import outputs
 
     whole, src = part.whole, part.dir
     part_config = json.loads((src / "config.json").read_text())
@@ -439,7 +439,7 @@ def merge_part(part: Cell, scale: Scale) -> None:
 
 def write_whole_cell_json(part: Cell, scale: Scale, part_dirs: list[Path], seeds: list[int]) -> None:
     """The cell's cell.json from its parts': every part's sessions (each with its seeds), one device line."""
-    from cpig_jax import outputs
+    from cpig_jax.runs import outputs
 
     found = [d for d in part_dirs if (d / "cell.json").exists()]
     records = [json.loads((d / "cell.json").read_text()) for d in found]
@@ -582,7 +582,7 @@ def write_cell_json(cell: Cell, scale: Scale, run: Running, rc: int, device: dic
         "wall_s": round(sum(s["wall_s"] for s in sessions), 1),
         "sessions": sessions,
     }
-    from cpig_jax import outputs
+    from cpig_jax.runs import outputs
 
     outputs.write_json(path, record)
 
@@ -610,7 +610,7 @@ def after_cell(cell: Cell, scale: Scale, run: Running, rc: int, device: dict, ar
 
 def relabel_curve(cell: Cell, scale: Scale) -> None:
     """A CPU-scale cell's curve.png carries the label in its title, like every figure of that protocol."""
-    from cpig_jax import outputs
+    from cpig_jax.runs import outputs
 
     rows = rr.read_cell(cell.dir)
     if rows:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cpig_jax import outputs
+from cpig_jax.runs import outputs
 from envs import returns
 
 # docs/reference.md §5, Table I (sparse rewards, 5 seeds): task -> algo -> final return.

@@ -25,7 +25,7 @@ if __package__ in (None, ""):  # run as a file: import this checkout's packages
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs  # noqa: E402
-from cpig_jax.config import Config, ConfigError, make_hparams, validate  # noqa: E402
+from cpig_jax.core.config import Config, ConfigError, make_hparams, validate  # noqa: E402
 from tests.learning_utils import random_policy_return, train_points  # noqa: E402
 from tests.test_learning_baselines import LAST, MARGIN, SETTINGS  # noqa: E402
 

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from cpig_jax.config import Config, HParams, make_hparams
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.core.config import Config, HParams, make_hparams
+from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
 
 
 def random_policy_return(env, episodes: int = 256, seed: int = 123) -> float:

@@ -1,5 +1,5 @@
-"""The behaviour-policy stochasticity metrics (`policies.action_std`): hand values of the helper, what CPIG,
-its variants and HASAC log once per training chunk (`Algorithm.behaviour_metrics`), and that the columns
+"""The behaviour-policy stochasticity metrics (`stochasticity.action_std`): hand values of the helper, what
+CPIG, its variants and HASAC log once per training chunk (`Algorithm.behaviour_metrics`), and that the columns
 reach a training chunk's metrics."""
 
 import math
@@ -9,13 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpig_jax.algos import hasac
-from cpig_jax.algos.cpig import VARIANTS, make_cpig
-from cpig_jax.buffer import make_replay_buffer
-from cpig_jax.config import Config, make_hparams
-from cpig_jax.policies import STD_DRAWS, STD_METRICS, STD_STATES, action_std
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
-from cpig_jax.types import Transition
+from cpig_jax.algos.cpig.learner import VARIANTS, make_cpig
+from cpig_jax.algos.harl import hasac
+from cpig_jax.core.buffer import make_replay_buffer
+from cpig_jax.core.config import Config, make_hparams
+from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.core.types import Transition
+from cpig_jax.rl.stochasticity import STD_DRAWS, STD_METRICS, STD_STATES, action_std
 from tests.toy_env import ToyEnv
 
 NETS = dict(

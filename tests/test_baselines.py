@@ -11,15 +11,17 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from cpig_jax.algos import hasac, hatd3, mappo
-from cpig_jax.algos.sequential import random_order, sequential_update, take_agent
-from cpig_jax.buffer import make_replay_buffer
-from cpig_jax.config import Config, ConfigError, make_hparams, paper_config, validate
-from cpig_jax.critics import TwinCritic
-from cpig_jax.nn import MLP
-from cpig_jax.optim import adam
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
-from cpig_jax.types import Trajectory, Transition
+from cpig_jax.algos import mappo
+from cpig_jax.algos.harl import hasac, hatd3
+from cpig_jax.algos.harl.sequential import random_order, sequential_update, take_agent
+from cpig_jax.core.buffer import make_replay_buffer
+from cpig_jax.core.config import Config, ConfigError, make_hparams, paper_config, validate
+from cpig_jax.core.optim import adam
+from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.core.types import Trajectory, Transition
+from cpig_jax.nets.critics import TwinCritic
+from cpig_jax.nets.mlp import MLP
+from cpig_jax.rl import ppo
 from tests.toy_env import ToyEnv
 
 SMALL = dict(harl_hidden=(8, 8), mappo_hidden=(8,))
@@ -342,7 +344,7 @@ def test_gae_hand_example_with_truncation_and_termination():
     next_value = jnp.array([0.4, 0.3, 0.6, 0.1])
     terminal = jnp.array([False, False, False, True])
     done = jnp.array([False, False, True, True])
-    adv = mappo.gae_advantages(reward, value, next_value, terminal, done, jnp.asarray(0.5), 0.5)
+    adv = ppo.gae_advantages(reward, value, next_value, terminal, done, jnp.asarray(0.5), 0.5)
     np.testing.assert_allclose(adv, [0.7625, 0.25, 2.0, 0.8], rtol=1e-6)
 
 
@@ -350,7 +352,7 @@ def test_gae_with_lambda_one_is_discounted_return_minus_value():
     reward, value = jnp.array([1.0, 2.0, 3.0]), jnp.array([0.5, 0.5, 0.5])
     no = jnp.zeros(3, bool)
     next_value = jnp.array([0.5, 0.5, 0.0])  # V(s_1), V(s_2), and 0 after the last step
-    adv = mappo.gae_advantages(reward, value, next_value, no, no, jnp.asarray(0.9), 1.0)
+    adv = ppo.gae_advantages(reward, value, next_value, no, no, jnp.asarray(0.9), 1.0)
     returns = [1 + 0.9 * 2 + 0.81 * 3, 2 + 0.9 * 3, 3.0]
     np.testing.assert_allclose(adv, np.array(returns) - 0.5, rtol=1e-6)
 
@@ -360,34 +362,34 @@ def test_ppo_clipped_objective_hand_values_and_gradient():
     # the clipped branch is the minimum (r = 1.5, A = 1 and r = 0.5, A = -1).
     ratio = jnp.array([0.5, 1.0, 1.5, 1.5, 0.5])
     adv = jnp.array([1.0, 1.0, 1.0, -1.0, -1.0])
-    np.testing.assert_allclose(float(mappo.ppo_clipped_objective(ratio, adv, 0.2)), 0.08, rtol=1e-6)
-    grad = jax.grad(mappo.ppo_clipped_objective)(ratio, adv, 0.2)
+    np.testing.assert_allclose(float(ppo.ppo_clipped_objective(ratio, adv, 0.2)), 0.08, rtol=1e-6)
+    grad = jax.grad(ppo.ppo_clipped_objective)(ratio, adv, 0.2)
     np.testing.assert_allclose(grad, np.array([1.0, 1.0, 0.0, -1.0, 0.0]) / 5, atol=1e-7)
 
 
 def test_clipped_value_loss_and_huber_hand_values():
     # V = 1 from V_old = 0, target 2, clip 0.2: huber(1) = 0.5, huber(2 - 0.2) = 1.62 -> max 1.62.
-    loss = mappo.clipped_value_loss(jnp.array([1.0]), jnp.array([0.0]), jnp.array([2.0]), 0.2, 10.0)
+    loss = ppo.clipped_value_loss(jnp.array([1.0]), jnp.array([0.0]), jnp.array([2.0]), 0.2, 10.0)
     np.testing.assert_allclose(float(loss), 1.62, rtol=1e-6)
-    np.testing.assert_allclose(mappo.huber(jnp.array([3.0, -12.0]), 10.0), [4.5, 70.0])
+    np.testing.assert_allclose(ppo.huber(jnp.array([3.0, -12.0]), 10.0), [4.5, 70.0])
 
 
 def test_value_norm_debiased_moments():
     # One EMA step from zero, debiased: mean 2, E[x^2] = 5, std = sqrt(5 - 4) = 1.
-    state = mappo.value_norm_update(mappo.init_value_norm(), jnp.array([1.0, 3.0]))
-    mean, std = mappo.value_norm_stats(state)
+    state = ppo.value_norm_update(ppo.init_value_norm(), jnp.array([1.0, 3.0]))
+    mean, std = ppo.value_norm_stats(state)
     np.testing.assert_allclose([float(mean), float(std)], [2.0, 1.0], rtol=1e-4)
     # Two steps with beta close to 1 weigh the batches equally: mean of [1, 3, 5, 7] = 4, var = 5.
-    state = mappo.value_norm_update(state, jnp.array([5.0, 7.0]))
-    mean, std = mappo.value_norm_stats(state)
+    state = ppo.value_norm_update(state, jnp.array([5.0, 7.0]))
+    mean, std = ppo.value_norm_stats(state)
     np.testing.assert_allclose([float(mean), float(std)], [4.0, math.sqrt(5.0)], rtol=1e-3)
 
 
 def test_gaussian_log_prob_and_entropy_against_scipy():
     actions, mean, std = jnp.array([0.3, -1.0]), jnp.array([0.1, 0.5]), jnp.array([0.25, 0.5])
-    lp = mappo.gaussian_log_prob(actions, mean, std, jnp.array([1.0, 0.0]))
+    lp = ppo.gaussian_log_prob(actions, mean, std, jnp.array([1.0, 0.0]))
     np.testing.assert_allclose(float(lp), norm.logpdf(0.3, 0.1, 0.25), rtol=1e-6)
-    ent = mappo.gaussian_entropy(std, jnp.ones(2))
+    ent = ppo.gaussian_entropy(std, jnp.ones(2))
     np.testing.assert_allclose(float(ent), norm.entropy(0, 0.25) + norm.entropy(0, 0.5), rtol=1e-6)
 
 

@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpig_jax import buffer as replay
-from cpig_jax.buffer import discounted_returns, make_replay_buffer, nstep_returns
-from cpig_jax.types import Transition
+from cpig_jax.core import buffer as replay
+from cpig_jax.core.buffer import discounted_returns, make_replay_buffer, nstep_returns
+from cpig_jax.core.types import Transition
 from envs.core import TimeStep
 from tests.toy_env import ToyEnv
 

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from flax import struct
 
-from cpig_jax import buffer as replay
-from cpig_jax import checkpoint
-from cpig_jax.buffer import make_replay_buffer
-from cpig_jax.checkpoint import CheckpointError
-from cpig_jax.config import Config
+from cpig_jax.core import buffer as replay
+from cpig_jax.core.buffer import make_replay_buffer
+from cpig_jax.core.config import Config
+from cpig_jax.runs import checkpoint
+from cpig_jax.runs.checkpoint import CheckpointError
 from tests.test_buffer import GAMMA, run
 from tests.toy_env import ToyEnv
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from flax import struct
 
-from cpig_jax import checkpoint
-from cpig_jax.checkpoint import CheckpointError
+from cpig_jax.runs import checkpoint
+from cpig_jax.runs.checkpoint import CheckpointError
 
 IDENTITY = {"env": "toy", "algo": "cpig", "config": {"actor_hidden": 16}}
 

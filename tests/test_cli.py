@@ -22,9 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpig_jax import checkpoint, cli_config, outputs, progress
-from cpig_jax.config import ConfigError
-from cpig_jax.run import StopSignals, build_parser, first_non_finite, main, plan_fresh, prepare
+from cpig_jax.cli.run import StopSignals, build_parser, first_non_finite, main, plan_fresh, prepare
+from cpig_jax.core.config import ConfigError
+from cpig_jax.runs import checkpoint, outputs, progress
+from cpig_jax.runs import spec as run_spec
 from tests.tiny_cli import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -440,42 +441,40 @@ def test_start_line_states_the_buffer_cap(tmp_path, capsys):
 
 
 def test_coercion_follows_the_field_types():
-    types = cli_config.field_types()
-    assert cli_config.coerce("16,16", types["critic_hidden"], "critic_hidden") == (16, 16)
-    assert cli_config.coerce([8], types["decoder_hidden"], "decoder_hidden") == (8,)
-    assert cli_config.coerce("1e5", types["total_steps"], "total_steps") == 100_000
-    assert cli_config.coerce("off", types["q_normalize"], "q_normalize") is False
-    options = cli_config.coerce('{"b": 2, "a": [1]}', types["env_options"], "env_options")
+    types = run_spec.field_types()
+    assert run_spec.coerce("16,16", types["critic_hidden"], "critic_hidden") == (16, 16)
+    assert run_spec.coerce([8], types["decoder_hidden"], "decoder_hidden") == (8,)
+    assert run_spec.coerce("1e5", types["total_steps"], "total_steps") == 100_000
+    assert run_spec.coerce("off", types["q_normalize"], "q_normalize") is False
+    options = run_spec.coerce('{"b": 2, "a": [1]}', types["env_options"], "env_options")
     assert options == (("a", (1,)), ("b", 2))
     for value, name in (("abc", "actor_lr"), ("1.5", "n_envs"), ("maybe", "q_normalize"), ("nan", "gamma")):
         with pytest.raises(ConfigError, match=name):
-            cli_config.coerce(value, types[name], name)
+            run_spec.coerce(value, types[name], name)
 
 
 def test_precedence_config_file_then_flags_then_set(tmp_path):
     file = tmp_path / "c.toml"
     file.write_text('env = "navigation"\nn_envs = 5\nactor_lr = 1e-3\n[sweep]\nalpha = [0.05, 0.2]\n')
-    spec = cli_config.resolve({"n_envs": 2, "steps": 150}, ["actor_lr=2e-3"], ["gamma=0.9,0.95"], str(file))
+    spec = run_spec.resolve({"n_envs": 2, "steps": 150}, ["actor_lr=2e-3"], ["gamma=0.9,0.95"], str(file))
     assert spec.config.n_envs == 2 and spec.config.actor_lr == 2e-3
     assert spec.config.total_steps == 1000  # rounded up to whole chunks of the paper's eval_every
     assert spec.sweep == (("alpha", (0.05, 0.2)), ("gamma", (0.9, 0.95)))
     assert spec.runs[:2] == [({"alpha": 0.05, "gamma": 0.9}, 0), ({"alpha": 0.05, "gamma": 0.95}, 0)]
     with pytest.raises(ConfigError, match="also given by --steps"):
-        cli_config.resolve({"env": "navigation", "steps": 100}, ["total_steps=200"], [], None)
-    assert cli_config.spec_from_json(json.loads(json.dumps(cli_config.spec_to_json(spec)))) == spec
+        run_spec.resolve({"env": "navigation", "steps": 100}, ["total_steps=200"], [], None)
+    assert run_spec.spec_from_json(json.loads(json.dumps(run_spec.spec_to_json(spec)))) == spec
 
 
 def test_each_algorithm_gets_its_own_settings_under_the_users():
     """The run command resolves the baselines' paper settings (their AlgorithmSpec.defaults), not CPIG's."""
-    hatd3 = cli_config.resolve({"env": "navigation", "algo": "hatd3"}, [], [], None).config
+    hatd3 = run_spec.resolve({"env": "navigation", "algo": "hatd3"}, [], [], None).config
     assert (hatd3.batch_size, hatd3.n_envs, hatd3.updates_per_step) == (1000, 20, 1)
-    mappo = cli_config.resolve({"env": "navigation", "algo": "mappo"}, [], [], None).config
+    mappo = run_spec.resolve({"env": "navigation", "algo": "mappo"}, [], [], None).config
     assert (mappo.n_envs, mappo.mappo_rollout_length) == (40, 25)
-    cpig = cli_config.resolve({"env": "navigation"}, [], [], None).config
+    cpig = run_spec.resolve({"env": "navigation"}, [], [], None).config
     assert (cpig.batch_size, cpig.n_envs, cpig.updates_per_step) == (256, 10, 10)
-    user = cli_config.resolve(
-        {"env": "navigation", "algo": "hatd3", "n_envs": 4}, ["batch_size=64"], [], None
-    )
+    user = run_spec.resolve({"env": "navigation", "algo": "hatd3", "n_envs": 4}, ["batch_size=64"], [], None)
     assert (user.config.n_envs, user.config.batch_size) == (4, 64)
 
 

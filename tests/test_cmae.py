@@ -13,12 +13,11 @@ import numpy as np
 import pytest
 from flax import struct
 
-from cpig_jax import simhash
-from cpig_jax.algos import cmae_goals as goals
-from cpig_jax.algos.cmae import CMAELatent, make_cmae_parts
-from cpig_jax.config import Config, ConfigError, make_hparams, paper_config, validate
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
-from cpig_jax.types import Batch
+from cpig_jax.algos.cmae import goals, simhash
+from cpig_jax.algos.cmae.learner import CMAELatent, make_cmae_parts
+from cpig_jax.core.config import Config, ConfigError, make_hparams, paper_config, validate
+from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.core.types import Batch
 from envs.core import MultiAgentEnv
 
 

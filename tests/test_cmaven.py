@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from flax import struct
 
-from cpig_jax.algos import cmaven
-from cpig_jax.cem import cem_maximize, elites
-from cpig_jax.mixing import QMixer, monotonic_mix
+from cpig_jax.algos.cmaven import learner as cmaven
+from cpig_jax.algos.cmaven.cem import cem_maximize, elites
+from cpig_jax.algos.cmaven.mixing import QMixer, monotonic_mix
 from tests.toy_env import ToyEnv
 
 # ----- CEM -----
@@ -193,7 +193,7 @@ TINY = cmaven.CMAVENSettings(
 
 
 def tiny_learner(settings=TINY):
-    from cpig_jax.config import Config, make_hparams
+    from cpig_jax.core.config import Config, make_hparams
 
     env = ToyEnv()
     functions = cmaven.make_cmaven_functions(settings, env)
@@ -299,8 +299,8 @@ def test_the_trainer_holds_z_fixed_within_each_episode_and_redraws_it_at_resets(
     """Two chunks (warm-up, then learning) of tiny CMAVEN on the toy env (5-step episodes, 4 envs): every
     stored step carries its episode's latent; a latent changes only where a new episode starts, and its s_0 is
     that episode's first state."""
-    from cpig_jax.config import Config, make_hparams, validate
-    from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+    from cpig_jax.core.config import Config, make_hparams, validate
+    from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
 
     config = validate(
         Config(

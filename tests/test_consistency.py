@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpig_jax.consistency import (
+from cpig_jax.algos.cpig.consistency import (
     ConsistencyNet,
     ConsistencySchedule,
     consistency_fn,
@@ -18,7 +18,7 @@ from cpig_jax.consistency import (
     sampling_taus,
     scalings,
 )
-from cpig_jax.nn import MLP, mish
+from cpig_jax.nets.mlp import MLP, mish
 
 OBS_DIM, ACT_DIM, CODE_DIM, BATCH = 5, 3, 4, 8
 SCHEDULE = ConsistencySchedule()
@@ -268,7 +268,7 @@ def test_reference_loss_moves_the_executed_one_step_actions():
     updates the reconstruction form reaches 0.19 (0.29 after 600, 0.13 after 1200), while the
     consistency-training form stays at 0.665 (0.662 after 1200): its pull reaches T only through M - 1
     EMA-coupled levels. The default `ref_loss` is the form that passes."""
-    from cpig_jax.config import Config
+    from cpig_jax.core.config import Config
 
     before, recon = _one_step_distance_after_training("reconstruction", 900)
     _, consistency = _one_step_distance_after_training("consistency", 900)

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 import envs
-from cpig_jax.algos.cpig import make_cpig
-from cpig_jax.buffer import make_replay_buffer
-from cpig_jax.config import Config, make_hparams
-from cpig_jax.policies import select_candidate
-from cpig_jax.types import Transition
+from cpig_jax.algos.cpig.learner import make_cpig
+from cpig_jax.algos.cpig.policies import select_candidate
+from cpig_jax.core.buffer import make_replay_buffer
+from cpig_jax.core.config import Config, make_hparams
+from cpig_jax.core.types import Transition
 from tests.toy_env import ToyEnv, ToyState
 
 TINY = dict(
@@ -172,7 +172,7 @@ def test_evaluation_executes_the_candidate_the_critic_prefers():
     key = jax.random.key(5)
     chosen = algo.act(learner, history, state, key, hp, False)
     # Rebuild the candidates with act's key splits (act -> sample key -> candidate keys per agent).
-    from cpig_jax.policies import make_policy
+    from cpig_jax.algos.cpig.policies import make_policy
 
     policy = make_policy(config, env.act_dim)
     _, sample_key, _ = jax.random.split(key, 3)

@@ -1,6 +1,7 @@
-"""CPIG's learner steps called one at a time (cpig_jax.algos.cpig's module-level functions over `CPIGNets`),
-on one replay batch of random play: each step changes what it exists to change and nothing else, with
-numbers worked out here. Seconds each, where the mechanism tests (test_cpig_mechanisms.py) train learners.
+"""CPIG's learner steps called one at a time (cpig_jax.algos.cpig.learner's module-level functions over
+`CPIGNets`), on one replay batch of random play: each step changes what it exists to change and nothing else,
+with numbers worked out here. Seconds each, where the mechanism tests (test_cpig_mechanisms.py) train
+learners.
 """
 
 import functools
@@ -10,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpig_jax.algos import cpig
-from cpig_jax.config import make_hparams
+from cpig_jax.algos.cpig import learner as cpig
+from cpig_jax.core.config import make_hparams
 from tests.test_cpig_mechanisms import HandCritic, warmup_batch
 
 

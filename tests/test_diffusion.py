@@ -1,4 +1,4 @@
-"""DDPM / DPM-Solver math (cpig_jax/diffusion.py) against closed forms for Gaussian data.
+"""DDPM / DPM-Solver math (cpig_jax/algos/cpig/diffusion.py) against closed forms for Gaussian data.
 
 For data x_0 ~ N(mu, s^2) the exact noise predictor is E[z | x_t] = sigma (x_t - alpha mu) / (alpha^2 s^2 +
 sigma^2). With it, every sampler step is affine in x, so the samplers' output distributions (DDPM) or
@@ -10,10 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpig_jax import diffusion
-from cpig_jax.config import Config
-from cpig_jax.diffusion import VPSchedule
-from cpig_jax.policies import make_policy
+from cpig_jax.algos.cpig import diffusion
+from cpig_jax.algos.cpig.diffusion import VPSchedule
+from cpig_jax.algos.cpig.policies import make_policy
+from cpig_jax.core.config import Config
 
 MU, STD = 0.3, 0.2
 

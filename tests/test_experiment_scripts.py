@@ -63,7 +63,7 @@ def test_coverage_counts_the_distinct_cells_of_the_written_rows_only():
     import jax
     import jax.numpy as jnp
 
-    from cpig_jax import simhash
+    from cpig_jax.algos.cmae import simhash
     from experiments import coverage
 
     hasher = simhash.make_simhash(((0,), (0, 1)), 2, 4, jax.random.key(0))

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from cpig_jax.algos import make_algorithm
-from cpig_jax.config import Config, make_hparams
-from cpig_jax.consistency import ConsistencyNet
-from cpig_jax.critics import make_twin_critic
-from cpig_jax.diffusion import NoiseNet
-from cpig_jax.nn import MLP
-from cpig_jax.policies import DeterministicNet
+from cpig_jax.algos.cpig.consistency import ConsistencyNet
+from cpig_jax.algos.cpig.diffusion import NoiseNet
+from cpig_jax.algos.cpig.policies import DeterministicNet
+from cpig_jax.core.config import Config, make_hparams
+from cpig_jax.nets.critics import make_twin_critic
+from cpig_jax.nets.mlp import MLP
 from tests.toy_env import ToyEnv
 
 

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpig_jax.policies import STD_METRICS
-from cpig_jax.run import main
+from cpig_jax.cli.run import main
+from cpig_jax.rl.stochasticity import STD_METRICS
 
 DATA = Path(__file__).parent / "data" / "golden_metrics"
 # The files log dense Navigation's sparse-reward metrics (eval_sparse_reward, ...) at the radius of their
@@ -46,8 +46,8 @@ RUNS = {
 }  # fmt: skip
 
 
-# Columns the files predate: the behaviour-policy stds (cpig_jax.policies.action_std), computed with a key
-# folded from the update key, so the learning keys, and every number in the files, are unchanged.
+# Columns the files predate: the behaviour-policy stds (cpig_jax.rl.stochasticity.action_std), computed with
+# a key folded from the update key, so the learning keys, and every number in the files, are unchanged.
 NEW_COLUMNS = STD_METRICS
 
 

@@ -135,10 +135,13 @@ def test_cpig_jax_and_envs_have_no_import_cycle():
 
 def test_the_graph_sees_the_config_registry_edge_and_no_way_back():
     graph = import_graph()
-    assert "cpig_jax.algos.registry" in graph["cpig_jax.config"]
-    assert "cpig_jax.algos" in graph["cpig_jax.config"]  # the package runs: its algorithms register
-    assert graph["cpig_jax.settings"] == set()  # the leaf
-    assert graph["cpig_jax.algos.registry"] == {"cpig_jax.settings"}
+    assert "cpig_jax.algos.registry" in graph["cpig_jax.core.config"]
+    assert "cpig_jax.algos" in graph["cpig_jax.core.config"]  # the package runs: its algorithms register
+    assert graph["cpig_jax.core.settings"] == set()  # the leaf
+    # the registry imports the settings module only (and its package cpig_jax.core, whose __init__ imports
+    # nothing)
+    assert graph["cpig_jax.algos.registry"] == {"cpig_jax.core", "cpig_jax.core.settings"}
+    assert graph["cpig_jax.core"] == set()
 
 
 def test_a_cycle_through_an_import_inside_a_function_is_found(tmp_path):
@@ -153,6 +156,56 @@ def test_a_cycle_through_an_import_inside_a_function_is_found(tmp_path):
     assert cycles(graph) == []  # c -> a only under TYPE_CHECKING
     (pkg / "c.py").write_text("def g():\n    import pkg.a\n")
     assert cycles(import_graph(tmp_path, ("pkg",))) == [["pkg.a", "pkg.sub.b", "pkg.c", "pkg.a"]]
+
+
+# The package's folders, lowest layer first: a module may import from its own layer and the ones before it.
+# core and algos import each other by design (the trainer builds the registered algorithm; the algorithms
+# read the settings, the optimiser and the batch types), so they share a layer.
+LAYERS = (("nets", "rl"), ("core", "algos"), ("runs",), ("viz",), ("cli",))
+
+
+def _folder(module: str) -> str:
+    """The role folder of a cpig_jax module ("" for cpig_jax itself and its top-level run.py)."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 2 or (len(parts) == 2 and parts[1] != "run") else ""
+
+
+def test_every_module_sits_in_a_role_folder():
+    top = sorted(p.name for p in (ROOT / "cpig_jax").glob("*.py"))
+    assert top == ["__init__.py", "run.py"]  # run.py: `python -m cpig_jax.run`, a shim of cpig_jax.cli.run
+    folders = {p.name for p in (ROOT / "cpig_jax").iterdir() if p.is_dir() and p.name != "__pycache__"}
+    assert folders == {name for layer in LAYERS for name in layer}
+    for init in (ROOT / "cpig_jax").rglob("__init__.py"):
+        if "viewer_js" not in init.parts:
+            assert ast.get_docstring(ast.parse(init.read_text())), f"{init}: no docstring saying what it holds"
+
+
+def test_no_module_imports_from_a_later_layer():
+    rank = {name: i for i, layer in enumerate(LAYERS) for name in layer}
+    nets_rl = {"nets", "rl"}
+    for module, targets in import_graph().items():
+        if not module.startswith("cpig_jax.") or not _folder(module):
+            continue
+        for target in targets:
+            if target.startswith("cpig_jax.") and _folder(target):
+                assert rank[_folder(target)] <= rank[_folder(module)], f"{module} imports {target}"
+                if _folder(module) in nets_rl:  # the leaves: building blocks that know no trainer
+                    assert _folder(target) in nets_rl, f"{module} imports {target}"
+
+
+def test_console_scripts_and_the_run_shim_point_at_the_commands():
+    import importlib
+    import tomllib
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert set(scripts) == {"cpig-run", "cpig-render", "cpig-report"}
+    for target in scripts.values():
+        module, _, attr = target.partition(":")
+        assert callable(getattr(importlib.import_module(module), attr)), target
+    from cpig_jax import run
+    from cpig_jax.cli import run as cli_run
+
+    assert run.main is cli_run.main  # `python -m cpig_jax.run` runs the same command as cpig-run
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpig_jax.intention import (
+from cpig_jax.algos.cpig.intention import (
     Codebook,
     HistoryEncoder,
     StateDecoder,

@@ -35,7 +35,7 @@ import numpy as np
 import pytest
 
 import envs
-from cpig_jax.config import Config, validate
+from cpig_jax.core.config import Config, validate
 from tests.learning_utils import random_policy_return, train_evals
 
 MARGIN = 2.5

@@ -5,22 +5,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpig_jax import losses
+from cpig_jax.algos.cpig import losses
+from cpig_jax.rl import td
 
 
 def test_td_target_clipped_double_q_and_termination():
     reward = jnp.array([1.0, 1.0, 0.5])
     terminal = jnp.array([False, True, False])  # a truncated step is simply not terminal
     next_q = jnp.array([[10.0, 10.0, -2.0], [8.0, 12.0, -1.0]])  # twin target critics
-    y = losses.td_target(reward, terminal, next_q, 0.9)
+    y = td.td_target(reward, terminal, next_q, 0.9)
     np.testing.assert_allclose(y, [1.0 + 0.9 * 8.0, 1.0, 0.5 + 0.9 * -2.0], rtol=1e-6)
 
 
 def test_critic_loss_sums_twins_and_stops_target_gradient():
     q = jnp.array([[1.0, 2.0], [0.0, 4.0]])
     target = jnp.array([0.0, 2.0])
-    assert float(losses.critic_loss(q, target)) == (1.0 + 0.0) / 2 + (0.0 + 4.0) / 2
-    grad_target = jax.grad(lambda t: losses.critic_loss(q, t))(target)
+    assert float(td.critic_loss(q, target)) == (1.0 + 0.0) / 2 + (0.0 + 4.0) / 2
+    grad_target = jax.grad(lambda t: td.critic_loss(q, t))(target)
     np.testing.assert_array_equal(grad_target, 0.0)
 
 

@@ -12,8 +12,8 @@ import pytest
 
 import envs
 from cpig_jax.algos import mat
-from cpig_jax.config import Config, ConfigError, make_hparams, paper_config, validate
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.core.config import Config, ConfigError, make_hparams, paper_config, validate
+from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
 from experiments.bench import iteration_config
 from tests import test_learning_baselines as baselines
 from tests.learning_utils import random_policy_return, train_evals

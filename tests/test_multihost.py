@@ -21,8 +21,8 @@ SEEDS = [0, 1, 2, 3]
 
 
 def build():
-    from cpig_jax.config import Config, make_hparams
-    from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+    from cpig_jax.core.config import Config, make_hparams
+    from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
     from tests.test_trainer import TINY
     from tests.toy_env import ToyEnv
 
@@ -62,7 +62,7 @@ def test_two_processes_equal_one_process(tmp_path):
     pipes = dict(stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     workers = [subprocess.Popen(cmd(pid), cwd=ROOT, env=env, **pipes) for pid in (0, 1)]
     # The reference, in this process on one device, while the workers compile.
-    from cpig_jax.sharding import gather_runs
+    from cpig_jax.core.sharding import gather_runs
 
     trainer, keys, hparams = build()
     state, metrics = train(trainer, trainer.init_batch(keys, hparams))
@@ -80,7 +80,7 @@ def test_two_processes_equal_one_process(tmp_path):
 
 
 def worker_main(pid: int, port: int, out: Path) -> None:
-    from cpig_jax import sharding
+    from cpig_jax.core import sharding
 
     sharding.initialize_multihost(f"127.0.0.1:{port}", 2, pid)
     import jax

@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.ad_checkpoint import print_saved_residuals
 
-from cpig_jax.critics import make_twin_critic
-from cpig_jax.nn import mish
+from cpig_jax.nets.critics import make_twin_critic
+from cpig_jax.nets.mlp import mish
 
 
 def autodiff_mish(x):

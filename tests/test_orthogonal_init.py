@@ -1,4 +1,4 @@
-"""The LAPACK-free orthogonal initializer (cpig_jax.nn.orthogonal) that MAPPO and MAT use.
+"""The LAPACK-free orthogonal initializer (cpig_jax.nets.mlp.orthogonal) that MAPPO and MAT use.
 
 jaxlib 0.10's CPU QR kernel can deadlock XLA's intra-op thread pool (2 threads on a 2-core machine): two
 batched QRs of a seeds-vmapped init each wait inside a pool thread for work queued behind them. gdb showed
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import envs
-from cpig_jax.config import Config, make_hparams
-from cpig_jax.nn import orthogonal, orthonormalize_columns
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.core.config import Config, make_hparams
+from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.nets.mlp import orthogonal, orthonormalize_columns
 
 LAPACK_QR = 'custom_call_target="lapack_sgeqrf'  # (metadata names test functions: match the call)
 

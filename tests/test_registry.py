@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 from flax import struct
 
-from cpig_jax import cli_config, settings
 from cpig_jax.algos import registry
 from cpig_jax.algos.base import Algorithm
-from cpig_jax.config import Config, ConfigError, make_hparams
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.core import settings
+from cpig_jax.core.config import Config, ConfigError, make_hparams
+from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.runs import spec as run_spec
 from tests.toy_env import ToyEnv
 
 N_CODES = 3
@@ -129,7 +130,7 @@ TINY = ["eval_every=100", "eval_episodes=3", "buffer_size=1000", "batch_size=8",
 
 
 def resolve(algo, sets=(), sweeps=()):
-    return cli_config.resolve({"env": "navigation", "algo": algo}, [*TINY, *sets], list(sweeps), None)
+    return run_spec.resolve({"env": "navigation", "algo": algo}, [*TINY, *sets], list(sweeps), None)
 
 
 def test_cli_resolution_knows_the_toy_by_its_registration_only(toy):
@@ -139,11 +140,11 @@ def test_cli_resolution_knows_the_toy_by_its_registration_only(toy):
     assert spec.sweep == (("toy_step_size", (0.5, 1.0)),)
     hp = make_hparams(config, **spec.points[1])
     assert set(hp.values) == {"gamma", "toy_step_size"} and float(hp.toy_step_size) == 1.0  # no eta, alpha...
-    saved = cli_config.spec_to_json(spec)
+    saved = run_spec.spec_to_json(spec)
     assert {"toy_step_size", "toy_noise", "toy_rollout"} <= set(saved["config"])
     assert "code_dim" not in saved["config"] and "mappo_clip" not in saved["config"]
-    assert cli_config.spec_from_json(saved) == spec
-    assert "toy, toy_rollout: gamma, toy_step_size" in cli_config.sweep_help()
+    assert run_spec.spec_from_json(saved) == spec
+    assert "toy, toy_rollout: gamma, toy_step_size" in run_spec.sweep_help()
     for sets, sweeps, words in (
         (["toy_stepsize=1"], [], ["toy_stepsize", "did you mean", "toy_step_size"]),
         (["code_dim=4"], [], ["code_dim", "setting of cpig", "not of algo=toy"]),

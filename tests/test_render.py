@@ -1,4 +1,4 @@
-"""`python -m cpig_jax.render` and `run --tensorboard` on tiny CPU runs.
+"""`python -m cpig_jax.viz.render` and `run --tensorboard` on tiny CPU runs.
 
 One tiny Navigation run (2 seeds x 2 actor learning rates, the program tests/test_cli.py's sweep test
 compiles, so the session's compilation cache has it) is trained with --tensorboard; an untrained Reacher4
@@ -23,9 +23,11 @@ import jax
 import numpy as np
 import pytest
 
-from cpig_jax import checkpoint, cli_config, outputs, playback, render
-from cpig_jax.run import identity_of
-from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
+from cpig_jax.runs import checkpoint, outputs, playback
+from cpig_jax.runs import spec as run_spec
+from cpig_jax.runs.spec import identity_of
+from cpig_jax.viz import render
 from tests import browser
 from tests.tiny_cli import TINY
 
@@ -49,17 +51,17 @@ def nav_run(tmp_path_factory) -> Path:
 
 def untrained_run_dir(out: Path, flags: dict, sets: list[str]) -> Path:
     """A run directory as `cpig_jax.run` writes it, with the checkpoint of a fresh (untrained) state."""
-    spec = cli_config.resolve(flags, sets, [], None)
+    spec = run_spec.resolve(flags, sets, [], None)
     cfg = spec.config
     import envs
 
     trainer = make_trainer(cfg, envs.make(cfg.env, cfg.reward, **cfg.env_kwargs))
     keys = seed_keys([seed for _, seed in spec.runs])
-    from cpig_jax.config import make_hparams
+    from cpig_jax.core.config import make_hparams
 
     state = trainer.init_batch(keys, stack_hparams([make_hparams(cfg, **p) for p, _ in spec.runs]))
     out.mkdir(parents=True)
-    outputs.write_json(out / "config.json", {**cli_config.spec_to_json(spec), "checkpoint_every": 1})
+    outputs.write_json(out / "config.json", {**run_spec.spec_to_json(spec), "checkpoint_every": 1})
     checkpoint.save(out / "checkpoints", 0, state, identity_of(spec), {"wall_time": 0.0, "chunk": 0})
     return out
 
@@ -75,7 +77,7 @@ def reacher_run(tmp_path_factory) -> Path:
 
 
 def render_cli(args: list, **env: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "cpig_jax.render", *map(str, args)]
+    cmd = [sys.executable, "-m", "cpig_jax.viz.render", *map(str, args)]
     return subprocess.run(
         cmd, cwd=ROOT, env=subprocess_env(**env), capture_output=True, text=True, timeout=900
     )
@@ -219,14 +221,14 @@ def test_tensorboard_has_every_metric_of_every_run_as_metrics_csv(nav_run):
 
 
 def test_tensorboard_is_off_by_default_and_kept_on_resume(tmp_path, capsys):
-    from cpig_jax.run import build_parser, plan_fresh, plan_resume
+    from cpig_jax.cli.run import build_parser, plan_fresh, plan_resume
 
     fresh = plan_fresh(build_parser().parse_args([*TINY, "--out", str(tmp_path / "a")]), None)
     assert fresh.tensorboard is False
     run_dir = tmp_path / "b"
     run_dir.mkdir()
-    spec = cli_config.resolve({"env": "navigation"}, [], [], None)
-    outputs.write_json(run_dir / "config.json", {**cli_config.spec_to_json(spec), "tensorboard": True})
+    spec = run_spec.resolve({"env": "navigation"}, [], [], None)
+    outputs.write_json(run_dir / "config.json", {**run_spec.spec_to_json(spec), "tensorboard": True})
     assert plan_resume(build_parser().parse_args(["--resume", str(run_dir)])).tensorboard is True
 
 

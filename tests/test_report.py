@@ -1,4 +1,4 @@
-"""`python -m cpig_jax.report` on hand-made run directories (numbers chosen so the table is checked by
+"""`python -m cpig_jax.viz.report` on hand-made run directories (numbers chosen so the table is checked by
 hand), and the page in headless Chromium: its screenshot shows the title and both series' curves."""
 
 from __future__ import annotations
@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpig_jax import cli_config, outputs, report
+from cpig_jax.runs import outputs
+from cpig_jax.runs import spec as run_spec
+from cpig_jax.viz import report
 from tests import browser
 
 # eval_return by (sweep point alpha, seed) at steps 100 (warm-up), 200, 300
@@ -28,9 +30,9 @@ def write_run(
 ) -> Path:
     sets = ["warmup_steps=100", "eval_every=100", "total_steps=300", "batch_size=64", "n_envs=10"]
     flags = {"env": "navigation", "algo": algo, "seeds": seeds, "seed": first_seed}
-    spec = cli_config.resolve(flags, sets, sweep, None)
+    spec = run_spec.resolve(flags, sets, sweep, None)
     path.mkdir()
-    outputs.write_json(path / "config.json", cli_config.spec_to_json(spec))
+    outputs.write_json(path / "config.json", run_spec.spec_to_json(spec))
     metrics = sorted({k for r in rows for k in r} - {"step", "seed", "wall_time", *spec.sweep_keys})
     csv = outputs.MetricsCSV(path / "metrics.csv", outputs.columns(spec.sweep_keys, metrics))
     csv.append(rows)

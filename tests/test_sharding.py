@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpig_jax.run import main
-from cpig_jax.sharding import check_runs_divisible, run_mesh
+from cpig_jax.cli.run import main
+from cpig_jax.core.sharding import check_runs_divisible, run_mesh
 
 ROOT = Path(__file__).resolve().parents[1]
 N_DEVICES = 4
@@ -79,9 +79,9 @@ def assert_trees_equal(a, b, what, **tol):
 def child_main() -> None:
     import jax
 
-    from cpig_jax.config import Config, make_hparams
-    from cpig_jax.sharding import run_sharding, shard_runs, sharded_trainer
-    from cpig_jax.trainer import make_trainer, seed_keys, stack_hparams
+    from cpig_jax.core.config import Config, make_hparams
+    from cpig_jax.core.sharding import run_sharding, shard_runs, sharded_trainer
+    from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
     from tests.test_trainer import TINY
     from tests.toy_env import ToyEnv
 

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpig_jax.config import Config, make_hparams
-from cpig_jax.trainer import make_trainer, push_history, seed_keys, stack_hparams
+from cpig_jax.core.config import Config, make_hparams
+from cpig_jax.core.trainer import make_trainer, push_history, seed_keys, stack_hparams
 from tests.toy_env import ToyEnv
 
 TINY = dict(

@@ -1,8 +1,11 @@
-"""Algorithms behind the `Algorithm` interface, one module each, collected by `registry`.
+"""Algorithms behind the `Algorithm` interface, collected by `registry`: one module per algorithm
+(`mappo`, `mat`), or one folder where an algorithm has parts of its own (`cpig/`, `harl/` for HATD3 and
+HASAC, `cmaven/`, `cmae/`), each with its learner in `learner.py` (HARL's in `hatd3.py` / `hasac.py`).
 
-Importing this package registers the built-in algorithms (each module calls `registry.register` for
-the names it provides: `cpig.py` for CPIG and its variants, which share one learner; `hatd3.py`,
-`hasac.py`, `mappo.py`, `mat.py`, `cmaven.py`, `cmae.py` for the baselines).
+Importing this package registers the built-in algorithms (each learner module calls `registry.register`
+for the names it provides: `cpig/learner.py` for CPIG and its variants, which share one learner;
+`harl/hatd3.py`, `harl/hasac.py`, `mappo.py`, `mat.py`, `cmaven/learner.py`, `cmae/learner.py` for the
+baselines).
 `make_algorithm(config, env)` builds `config.algo`.
 """
 
@@ -10,12 +13,18 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from cpig_jax.algos import cpig, hasac, hatd3, mappo, mat, registry  # noqa: E402, F401, I001  (registration)
+# the import order is the registration order, which orders the registry's names
+# isort: off
+from cpig_jax.algos.cpig import learner as cpig  # noqa: F401
+from cpig_jax.algos.harl import hasac, hatd3  # noqa: F401
+from cpig_jax.algos import mappo, mat, registry  # noqa: F401
+
+# isort: on
 from cpig_jax.algos.base import Algorithm
 from envs.core import MultiAgentEnv
 
-if TYPE_CHECKING:  # a type only: cpig_jax.config imports the registry, which imports this package
-    from cpig_jax.config import Config
+if TYPE_CHECKING:  # a type only: cpig_jax.core.config imports the registry, which imports this package
+    from cpig_jax.core.config import Config
 
 
 def make_algorithm(config: Config, env: MultiAgentEnv) -> Algorithm:
@@ -35,6 +44,7 @@ def make_algorithm(config: Config, env: MultiAgentEnv) -> Algorithm:
 
 
 # registered after the learners they build on, so the order of the first names stays as it was
-from cpig_jax.algos import cmae, cmaven  # noqa: E402, F401
+from cpig_jax.algos.cmae import learner as cmae  # noqa: E402, F401, I001
+from cpig_jax.algos.cmaven import learner as cmaven  # noqa: E402, F401
 
 __all__ = ["Algorithm", "make_algorithm", "registry"]

@@ -33,7 +33,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cpig_jax.types import Batch, Trajectory  # noqa: F401  (re-exported: the learners' input types)
+from cpig_jax.core.types import Batch, Trajectory  # noqa: F401  (re-exported: the learners' input types)
 
 
 class Algorithm(NamedTuple):

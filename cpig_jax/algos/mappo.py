@@ -22,31 +22,38 @@ from flax import struct
 
 from cpig_jax.algos.base import Algorithm, Trajectory
 from cpig_jax.algos.registry import AlgorithmSpec, register
-from cpig_jax.nn import orthogonal
-from cpig_jax.optim import adam, init_opt
-from cpig_jax.settings import ConfigError, Setting, non_negative, positive, positive_int, unit_closed, widths
+from cpig_jax.core.optim import adam, init_opt
+from cpig_jax.core.settings import (
+    ConfigError,
+    Setting,
+    non_negative,
+    positive,
+    positive_int,
+    unit_closed,
+    widths,
+)
+from cpig_jax.nets.mlp import orthogonal
+from cpig_jax.rl.ppo import (
+    STD_SCALE,
+    ValueNormState,
+    clipped_value_loss,
+    gae_advantages,
+    gaussian_entropy,
+    gaussian_log_prob,
+    init_value_norm,
+    ppo_clipped_objective,
+    value_norm_stats,
+    value_norm_update,
+)
 from envs.core import MultiAgentEnv
 
-if TYPE_CHECKING:  # read as types only: cpig_jax.config imports the registry, which imports this module
-    from cpig_jax.config import Config, HParams
+if TYPE_CHECKING:  # read as types only: cpig_jax.core.config imports the registry, which imports this module
+    from cpig_jax.core.config import Config, HParams
 
 METRICS = (
     "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "policy_std", "value_mean",
     "return_mean", "return_std",
 )  # fmt: skip
-STD_SCALE = 0.5  # HARL's std_y_coef: std = STD_SCALE * sigmoid(w), at most 0.5 in the [-1, 1] action box
-VALUE_NORM_BETA = 0.99999  # MAPPO ValueNorm's EMA rate (with debiasing, close to a running average)
-VALUE_NORM_MIN_VAR = 1e-2  # MAPPO ValueNorm's variance floor
-LOG_2PI = math.log(2.0 * math.pi)
-
-
-@struct.dataclass
-class ValueNormState:
-    """MAPPO's ValueNorm: EMA of the first two moments of the returns, debiased as in Adam."""
-
-    mean: jax.Array  # []
-    mean_sq: jax.Array  # []
-    debias: jax.Array  # [] sum of the EMA weights so far
 
 
 @struct.dataclass
@@ -56,83 +63,6 @@ class MAPPOLearner:
     actor_opt: tuple
     critic_opt: tuple
     value_norm: ValueNormState
-
-
-def init_value_norm() -> ValueNormState:
-    zero = jnp.zeros((), jnp.float32)
-    return ValueNormState(zero, zero, zero)
-
-
-def value_norm_update(
-    state: ValueNormState, values: jax.Array, beta: float = VALUE_NORM_BETA
-) -> ValueNormState:
-    """One EMA step with the batch mean of `values` and of their squares (MAPPO ValueNorm.update)."""
-    return ValueNormState(
-        mean=beta * state.mean + (1.0 - beta) * jnp.mean(values),
-        mean_sq=beta * state.mean_sq + (1.0 - beta) * jnp.mean(values**2),
-        debias=beta * state.debias + (1.0 - beta),
-    )
-
-
-def value_norm_stats(state: ValueNormState) -> tuple[jax.Array, jax.Array]:
-    """Debiased (mean, std); std floored at sqrt(VALUE_NORM_MIN_VAR)."""
-    d = jnp.maximum(state.debias, 1e-5)
-    mean, mean_sq = state.mean / d, state.mean_sq / d
-    return mean, jnp.sqrt(jnp.maximum(mean_sq - mean**2, VALUE_NORM_MIN_VAR))
-
-
-def gae_advantages(
-    reward: jax.Array, value: jax.Array, next_value: jax.Array, terminal: jax.Array, done: jax.Array,
-    gamma: jax.Array, lam: float,
-) -> jax.Array:  # fmt: skip
-    """Generalised advantage estimation (Schulman et al. 2016 eq. 16), time-major [T, ...]:
-
-    delta_t = r_t + gamma (1 - terminal_t) V(s'_t) - V(s_t),  A_t = delta_t + gamma lam (1 - done_t) A_{t+1},
-    with s'_t the state the step reached (before auto-reset), so a time-limit truncation bootstraps from
-    V(s'_t) while the recursion stops at every episode end; A after the last step is 0.
-    """
-    delta = reward + gamma * (1.0 - terminal.astype(reward.dtype)) * next_value - value
-    keep = gamma * lam * (1.0 - done.astype(reward.dtype))
-
-    def backwards(later, inputs):
-        d, k = inputs
-        adv = d + k * later
-        return adv, adv
-
-    _, advantages = jax.lax.scan(backwards, jnp.zeros_like(delta[0]), (delta, keep), reverse=True)
-    return advantages
-
-
-def ppo_clipped_objective(ratio: jax.Array, advantage: jax.Array, clip: float) -> jax.Array:
-    """PPO's clipped surrogate (Schulman et al. 2017 eq. 7), to be maximised:
-    E[min(r A, clip(r, 1 - eps, 1 + eps) A)]."""
-    return jnp.mean(jnp.minimum(ratio * advantage, jnp.clip(ratio, 1.0 - clip, 1.0 + clip) * advantage))
-
-
-def huber(error: jax.Array, delta: float) -> jax.Array:
-    """Huber loss: e^2 / 2 for |e| <= delta, delta (|e| - delta / 2) beyond (MAPPO's huber_loss)."""
-    abs_e = jnp.abs(error)
-    return jnp.where(abs_e <= delta, 0.5 * error**2, delta * (abs_e - 0.5 * delta))
-
-
-def clipped_value_loss(
-    values: jax.Array, old_values: jax.Array, targets: jax.Array, clip: float, delta: float
-) -> jax.Array:
-    """MAPPO's clipped value loss (Yu et al. 2022, §value clipping): with V_clip = V_old + clip(V - V_old,
-    -eps, eps), E[max(huber(y - V), huber(y - V_clip))], all in normalised value units."""
-    clipped = old_values + jnp.clip(values - old_values, -clip, clip)
-    return jnp.mean(jnp.maximum(huber(targets - values, delta), huber(targets - clipped, delta)))
-
-
-def gaussian_log_prob(actions: jax.Array, mean: jax.Array, std: jax.Array, mask: jax.Array) -> jax.Array:
-    """log N(actions; mean, diag std^2), summed over the action entries where mask = 1."""
-    z = (actions - mean) / std
-    return jnp.sum(mask * (-0.5 * z**2 - jnp.log(std) - 0.5 * LOG_2PI), axis=-1)
-
-
-def gaussian_entropy(std: jax.Array, mask: jax.Array) -> jax.Array:
-    """Entropy of the diagonal Gaussian over the entries where mask = 1: sum (1/2 + log(2 pi)/2 + log std)."""
-    return jnp.sum(mask * (0.5 + 0.5 * LOG_2PI + jnp.log(std)), axis=-1)
 
 
 class GaussianActor(nn.Module):

@@ -26,7 +26,19 @@ import jax.numpy as jnp
 from flax import struct
 
 from cpig_jax.algos.base import Algorithm, Trajectory
-from cpig_jax.algos.mappo import (
+from cpig_jax.algos.registry import AlgorithmSpec, register
+from cpig_jax.core.optim import adam, init_opt
+from cpig_jax.core.settings import (
+    ConfigError,
+    Setting,
+    non_negative,
+    one_of,
+    positive,
+    positive_int,
+    unit_closed,
+)
+from cpig_jax.nets.mlp import orthogonal
+from cpig_jax.rl.ppo import (
     STD_SCALE,
     ValueNormState,
     clipped_value_loss,
@@ -38,14 +50,10 @@ from cpig_jax.algos.mappo import (
     value_norm_stats,
     value_norm_update,
 )
-from cpig_jax.algos.registry import AlgorithmSpec, register
-from cpig_jax.nn import orthogonal
-from cpig_jax.optim import adam, init_opt
-from cpig_jax.settings import ConfigError, Setting, non_negative, one_of, positive, positive_int, unit_closed
 from envs.core import MultiAgentEnv
 
-if TYPE_CHECKING:  # read as types only: cpig_jax.config imports the registry, which imports this module
-    from cpig_jax.config import Config, HParams
+if TYPE_CHECKING:  # read as types only: cpig_jax.core.config imports the registry, which imports this module
+    from cpig_jax.core.config import Config, HParams
 
 METRICS = (
     "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "policy_std", "value_mean",

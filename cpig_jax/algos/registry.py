@@ -1,12 +1,13 @@
 """The algorithm registry: each algorithm declares everything about itself once, in its own module.
 
-An `AlgorithmSpec` names one algorithm and carries its settings (`cpig_jax.settings.Setting`: name, default,
-type, check), which of the settings are traced (sweepable `HParams`), its per-env-family defaults, whether it
-is on-policy (and its rollout length) and its builder. `register` collects the specs; the trainer, `Config`,
-the CLI and the policies ask the registry and know no algorithm by name. The built-in algorithms register
-themselves when `cpig_jax.algos` is imported (this module's package), so any import of the registry sees them.
-This module imports `cpig_jax.settings` only: `cpig_jax.config` imports the registry, never the other way
-round (the algorithms read `Config` as a type only), so there is no import cycle (`tests/test_imports.py`).
+An `AlgorithmSpec` names one algorithm and carries its settings (`cpig_jax.core.settings.Setting`: name,
+default, type, check), which of the settings are traced (sweepable `HParams`), its per-env-family defaults,
+whether it is on-policy (and its rollout length) and its builder. `register` collects the specs; the trainer,
+`Config`, the CLI and the policies ask the registry and know no algorithm by name. The built-in algorithms
+register themselves when `cpig_jax.algos` is imported (this module's package), so any import of the registry
+sees them. This module imports `cpig_jax.core.settings` only: `cpig_jax.core.config` imports the registry,
+never the other way round (the algorithms read `Config` as a type only), so there is no import cycle
+(`tests/test_imports.py`).
 
 Key namespace (docs/algorithms.md, "Config keys"): a key is either a shared `Config` field or a setting of one
 or more algorithms. A key declared by several algorithms (CPIG's settings by its variants, `harl_*` by HATD3
@@ -21,10 +22,10 @@ import difflib
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
-from cpig_jax.settings import SHARED_FIELD_NAMES, SHARED_TRACED, ConfigError, Setting
+from cpig_jax.core.settings import SHARED_FIELD_NAMES, SHARED_TRACED, ConfigError, Setting
 
 if TYPE_CHECKING:  # the config looks algorithms up here; this module reads it as a type only
-    from cpig_jax.config import Config
+    from cpig_jax.core.config import Config
 
 FAMILIES = ("mpe", "mujoco")  # env-family keys of `AlgorithmSpec.defaults` (an env name is also allowed)
 

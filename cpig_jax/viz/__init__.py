@@ -1,0 +1,1 @@
+"""Looking at runs: episode rendering (GIF / MP4 / the Brax viewer page) and the HTML report."""
