@@ -5,20 +5,21 @@
     python experiments/device_run.py --collect DIR [--wait-s 540] [--out DIR]
     python experiments/device_run.py --list
 
-On the device machine, from the repository root (or a clean copy of it), with the wheels of the packages
-its image lacks (mujoco, mujoco-mjx, brax and what they need) carried in `.whl/`: they are installed with
-pip into a private folder (`--site`, default /tmp/site) put first on the children's PYTHONPATH, beside the
-image's own JAX. Each preset is a list of jobs, every job one command (`experiments/reproduce.py`,
-`experiments/bench.py time`, `python -m cpig_jax.run`, ...); all jobs start at once and share the card,
-each with its own log under `<out>/logs/`, and the reproduction jobs get `--budget-s` so their cells stop
-with a checkpoint before the time is up. When every job is done (or the budget is over: jobs still running
-get SIGTERM, then SIGKILL), the results folders the preset names are packed into `<out>/results.tgz`
-(checkpoints and replay buffers left out), and a summary table (job, exit status, seconds, the last line of
-its log) is printed last and written to `<out>/summary.md`. `<out>` defaults to $OUT (the device tool's
-folder that comes back), else `device_out/`. `--algos` replaces the methods of the preset's reproduction
-jobs (e.g. only the cells that are still missing), `--jobs` keeps only the named jobs, and `--seeds N
---first-seed S` makes the reproduction jobs run seeds S..S+N-1 of each cell as one part (a cell too long
-for one machine's hold, made over several sessions; experiments/reproduce.py).
+On the device machine, from the repository root (or a clean copy of it), with the wheels of the packages its
+image lacks (mujoco, mujoco-mjx, brax and what they need) carried in `.whl/`: they are installed with pip into
+a private folder (`--site`, default /tmp/site) put first on the children's PYTHONPATH, beside the image's own
+JAX. Each preset is a list of jobs, every job one command (`experiments/reproduce.py`, `experiments/bench.py
+time`, `python -m cpig_jax.run`, ...); all jobs start at once and share the card, each with its own log under
+`<out>/logs/`, and the reproduction jobs get `--budget-s` so their cells stop with a checkpoint before the
+time is up. When every job is done (or the budget is over: jobs still running get SIGTERM, then SIGKILL), the
+results folders the preset names are packed into `<out>/results.tgz` (checkpoints and replay buffers left
+out), and a summary table (job, exit status, seconds, the last line of its log) is printed last and written to
+`<out>/summary.md`. `<out>` defaults to $OUT (the device tool's folder that comes back), else `device_out/`.
+`--algos` replaces the methods of the preset's reproduction and benchmark jobs (e.g. only the cells that are
+still missing), `--jobs` keeps only the named jobs, and `--seeds N --first-seed S` makes the reproduction jobs
+run seeds S..S+N-1 of each cell as one part (a cell too long for one machine's hold, made over several
+sessions; experiments/reproduce.py). A job of another kind whose command names one of these options (the
+bench jobs' `--algos`, `--seeds`) gets the given value too.
 
 Longer than one device command (at most 10 minutes): `--detach` starts the preset in a process session of
 its own (it outlives the command that started it, until the machine is given back) with its outputs in
@@ -267,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wheels", type=Path, default=REPO / ".whl", help="wheels to install (default .whl/)")
     p.add_argument("--site", type=Path, default=Path("/tmp/site"), help="where they are installed")
     p.add_argument("--dry-run", action="store_true", help="print the jobs' commands; run nothing")
-    p.add_argument("--algos", default=None, help="methods of the reproduction jobs (replaces the preset's)")
+    p.add_argument("--algos", default=None, help="methods of the reproduction and bench jobs")
     p.add_argument("--jobs", default=None, help="comma list: run only these jobs of the preset")
     p.add_argument("--seeds", default=None, help="seeds per cell of the reproduction jobs")
     p.add_argument(
@@ -325,14 +326,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def with_options(preset: Preset, options: dict[str, str | None]) -> Preset:
-    """The preset with each given reproduction option (e.g. `--algos`) set on its reproduction jobs."""
+    """The preset with each given reproduction option (e.g. `--algos`) set on its reproduction jobs, and
+    on any other job whose command already takes that option (`--algos` of the bench jobs)."""
     jobs = []
     for job in preset.jobs:
         argv = list(job.argv)
-        if job.budgeted:
-            for name, value in options.items():
-                if value is not None:
-                    argv = [*drop_option(argv, name), name, value]
+        for name, value in options.items():
+            if value is not None and (job.budgeted or name in argv):
+                argv = [*drop_option(argv, name), name, value]
         jobs.append(dataclasses.replace(job, argv=tuple(argv)))
     return dataclasses.replace(preset, jobs=tuple(jobs))
 

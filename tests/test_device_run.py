@@ -49,6 +49,14 @@ def test_unknown_preset_and_bad_budget_are_refused():
     assert bad.returncode == 2 and "--budget-s=0.0: must be > 0" in bad.stderr
 
 
+def test_algos_replace_a_bench_jobs_methods_and_leave_jobs_without_the_option_alone():
+    preset = device_run.with_options(device_run.PRESETS["speed"], {"--algos": "hatd3,cpig", "--seeds": None})
+    bench, run = (job.argv for job in preset.jobs)
+    assert bench.count("--algos") == 1 and bench[bench.index("--algos") + 1] == "hatd3,cpig"
+    assert "--envs" in bench and bench[bench.index("--envs") + 1] == "navigation,halfcheetah_2x3"
+    assert run == device_run.PRESETS["speed"].jobs[1].argv  # the training command takes no --algos
+
+
 def test_algos_replace_the_reproduction_jobs_methods_and_isolated_jobs_write_outside_the_repo(tmp_path):
     preset = device_run.with_options(device_run.PRESETS["table1-cpu-mpe"], {"--algos": "cmae,cpig"})
     for job in preset.jobs:
