@@ -401,6 +401,48 @@ TINY_ON_POLICY = dict(
 )  # fmt: skip
 
 
+def ppo_minibatch(nets, n, key, sign):
+    """A hand-made minibatch for MAPPO's steps: random observations, states and (masked) actions, every
+    advantage `sign`, old log-probs of the current policy, old values at 0 and value targets at 2."""
+    k_obs, k_state, k_act = jax.random.split(key, 3)
+    obs = jax.random.normal(k_obs, (n, nets.n_agents, nets.obs_dim))
+    actions = 0.3 * jax.random.normal(k_act, (n, nets.n_agents, nets.act_dim)) * nets.action_mask
+    return obs, jax.random.normal(k_state, (n, nets.state_dim)), actions, jnp.full((n,), sign)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_mappo_minibatch_step_moves_log_probs_along_the_advantage_and_values_toward_the_target(sign):
+    """One `minibatch_update` alone: at ratio 1 the surrogate is the mean advantage (policy_loss = -sign,
+    approx_kl = clip_fraction = 0), the value loss is MAPPO's Huber by hand, the log-probs of the taken
+    actions rise where the advantage is positive and fall where it is negative (entropy bonus off), and the
+    value-norm statistics are left alone; 30 steps bring the values most of the way to their target."""
+    env = ToyEnv()
+    config = Config(algo="mappo", mappo_entropy_coef=0.0, **SMALL)
+    nets = mappo.make_nets(config, env)
+    hp = make_hparams(config, actor_lr=1e-3, critic_lr=1e-2)
+    learner = mappo.init(nets, jax.random.key(0), hp)
+    obs, state, actions, advantage = ppo_minibatch(nets, 64, jax.random.key(1), sign)
+    values = nets.critic.apply(learner.critic, state)
+    mb = mappo.Samples(
+        obs=obs, global_state=state, actions=actions, advantage=advantage,
+        old_log_prob=mappo.log_probs(nets, learner.actor, obs, actions), old_value=values,
+        target=jnp.full((64,), 2.0),
+    )  # fmt: skip
+    step = jax.jit(lambda lr, b: mappo.minibatch_update(nets, lr, b, hp))
+    new, m = step(learner, mb)
+    np.testing.assert_allclose(float(m["policy_loss"]), -sign, rtol=1e-6)
+    assert float(m["approx_kl"]) == pytest.approx(0.0, abs=1e-7) and float(m["clip_fraction"]) == 0.0
+    np.testing.assert_allclose(float(m["value_loss"]), float(jnp.mean(0.5 * (values - 2.0) ** 2)), rtol=1e-5)
+    moved = mappo.log_probs(nets, new.actor, obs, actions) - mb.old_log_prob  # [N, n_agents]
+    assert float(sign * jnp.mean(moved)) > 0.0
+    assert all(float(sign * jnp.mean(moved[:, a])) > 0.0 for a in range(nets.n_agents))
+    assert not changed(new.value_norm, learner.value_norm)
+    gap0 = float(jnp.mean(jnp.abs(values - 2.0)))
+    for _ in range(30):  # values stay within the clip range of old_value as it is moved along
+        new, m = step(new, mb.replace(old_value=nets.critic.apply(new.critic, state)))
+    assert float(jnp.mean(jnp.abs(nets.critic.apply(new.critic, state) - 2.0))) < 0.5 * gap0
+
+
 def test_on_policy_config_counts_and_validation():
     config = validate(Config(**TINY_ON_POLICY))
     assert config.on_policy and config.steps_per_iteration == 10 and config.iters_per_chunk == 2

@@ -13,14 +13,15 @@ normaliser is updated once per rollout (MAPPO updates it per minibatch on the sa
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
-from cpig_jax.algos.base import Algorithm, Trajectory
+from cpig_jax.algos.base import Algorithm, Trajectory, bind_steps, env_sizes
 from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.core.optim import adam, init_opt
 from cpig_jax.core.settings import (
@@ -107,145 +108,184 @@ class Samples:
     target: jax.Array  # [N], return target (normalised units)
 
 
-def make_mappo(config: Config, env: MultiAgentEnv) -> Algorithm:
-    """MAPPO behind the `Algorithm` interface.
+class MAPPONets(NamedTuple):
+    """MAPPO's networks, optimiser and static sizes: what its steps read besides the learner state."""
 
-    Long because it is a factory (Brax's pattern): short closures that bind the static settings and the
-    env's sizes, none long itself, returned as one bundle of pure functions."""
-    n_agents, obs_dim, act_dim = env.n_agents, env.obs_dim, env.act_dim
-    action_mask = jnp.asarray(env.action_mask)
-    actor_net = GaussianActor(hidden=tuple(config.mappo_hidden), act_dim=act_dim)
-    critic_net = ValueNet(hidden=tuple(config.mappo_hidden))
-    policies = jax.vmap(actor_net.apply)  # stacked params, [n_agents, ..., obs_dim] -> (mean, std)
+    config: Config
+    actor: GaussianActor  # one agent's policy; the learner stacks the agents' parameters
+    critic: ValueNet
+    tx: optax.GradientTransformation  # actors (per agent) and critic
+    action_mask: jax.Array  # [n_agents, act_dim]
+    n_agents: int
+    obs_dim: int
+    act_dim: int
+    state_dim: int
+    n_samples: int  # samples per rollout: n_envs x mappo_rollout_length
+    minibatch: int  # samples per minibatch
+
+
+def make_nets(config: Config, env: MultiAgentEnv) -> MAPPONets:
     n_samples = config.n_envs * config.mappo_rollout_length
-    batch = n_samples // config.mappo_minibatches
-    tx = adam(config.mappo_grad_clip)  # actors (per agent) and critic
+    return MAPPONets(
+        config=config,
+        actor=GaussianActor(hidden=tuple(config.mappo_hidden), act_dim=env.act_dim),
+        critic=ValueNet(hidden=tuple(config.mappo_hidden)),
+        tx=adam(config.mappo_grad_clip),
+        n_samples=n_samples,
+        minibatch=n_samples // config.mappo_minibatches,
+        **env_sizes(env),
+    )
 
-    def init(key: jax.Array, hp: HParams) -> MAPPOLearner:
-        actor_key, critic_key = jax.random.split(key)
-        actor = jax.vmap(lambda k: actor_net.init(k, jnp.zeros((1, obs_dim))))(
-            jax.random.split(actor_key, n_agents)
-        )
-        critic = critic_net.init(critic_key, jnp.zeros((1, env.state_dim)))
-        return MAPPOLearner(
-            actor=actor,
-            critic=critic,
-            actor_opt=jax.vmap(lambda p: init_opt(tx, p, hp.actor_lr))(actor),
-            critic_opt=init_opt(tx, critic, hp.critic_lr),
-            value_norm=init_value_norm(),
-        )
 
-    def act(
-        learner: MAPPOLearner,
-        obs_history: jax.Array,
-        global_state: jax.Array,
-        key: jax.Array,
-        hp: HParams,
-        explore: bool,
-    ) -> jax.Array:
-        del global_state  # decentralised acting; no critic-based action selection
-        mean, std = policies(learner.actor, obs_history[:, -1])
-        if explore:  # unclipped sample: its log-prob is exact; the env clips to [-1, 1]
-            return (mean + std * jax.random.normal(key, mean.shape)) * action_mask
-        return jnp.clip(mean, -1.0, 1.0) * action_mask
+def make_mappo(config: Config, env: MultiAgentEnv) -> Algorithm:
+    """MAPPO behind the `Algorithm` interface: this module's steps bound to the networks (`make_nets`)."""
+    algo = bind_steps(make_nets(config, env), "mappo", METRICS, init=init, act=act, update=None,
+                      update_rollout=update_rollout)  # fmt: skip
+    return algo._replace(rollout_length=config.mappo_rollout_length)
 
-    def denormalize(learner: MAPPOLearner, values: jax.Array) -> jax.Array:
-        if not config.mappo_value_norm:
-            return values
+
+def policies(nets: MAPPONets, actor: dict, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Every agent's (mean, std) from its own parameters: stacked params, [n_agents, ..., obs_dim] obs."""
+    return jax.vmap(nets.actor.apply)(actor, obs)
+
+
+def init(nets: MAPPONets, key: jax.Array, hp: HParams) -> MAPPOLearner:
+    actor_key, critic_key = jax.random.split(key)
+    actor = jax.vmap(lambda k: nets.actor.init(k, jnp.zeros((1, nets.obs_dim))))(
+        jax.random.split(actor_key, nets.n_agents)
+    )
+    critic = nets.critic.init(critic_key, jnp.zeros((1, nets.state_dim)))
+    return MAPPOLearner(
+        actor=actor,
+        critic=critic,
+        actor_opt=jax.vmap(lambda p: init_opt(nets.tx, p, hp.actor_lr))(actor),
+        critic_opt=init_opt(nets.tx, critic, hp.critic_lr),
+        value_norm=init_value_norm(),
+    )
+
+
+def act(
+    nets: MAPPONets,
+    learner: MAPPOLearner,
+    obs_history: jax.Array,
+    global_state: jax.Array,
+    key: jax.Array,
+    hp: HParams,
+    explore: bool,
+) -> jax.Array:
+    del global_state  # decentralised acting; no critic-based action selection
+    mean, std = policies(nets, learner.actor, obs_history[:, -1])
+    if explore:  # unclipped sample: its log-prob is exact; the env clips to [-1, 1]
+        return (mean + std * jax.random.normal(key, mean.shape)) * nets.action_mask
+    return jnp.clip(mean, -1.0, 1.0) * nets.action_mask
+
+
+def denormalize(nets: MAPPONets, learner: MAPPOLearner, values: jax.Array) -> jax.Array:
+    if not nets.config.mappo_value_norm:
+        return values
+    mean, std = value_norm_stats(learner.value_norm)
+    return values * std + mean
+
+
+def log_probs(nets: MAPPONets, actor: dict, obs: jax.Array, actions: jax.Array) -> jax.Array:
+    """[N, n_agents] log-probs of `actions` [N, n_agents, A] at obs [N, n_agents, obs_dim]."""
+    mean, std = policies(nets, actor, jnp.swapaxes(obs, 0, 1))
+    log_prob = gaussian_log_prob(jnp.swapaxes(actions, 0, 1), mean, std, nets.action_mask[:, None])
+    return jnp.swapaxes(log_prob, 0, 1)
+
+
+def prepare(
+    nets: MAPPONets, learner: MAPPOLearner, traj: Trajectory, hp: HParams
+) -> tuple[MAPPOLearner, Samples, dict]:
+    """GAE on the rollout (values denormalised), ValueNorm update, normalised targets and advantages."""
+    config = nets.config
+    old_value = denormalize(nets, learner, nets.critic.apply(learner.critic, traj.global_state))  # [T, E]
+    next_value = denormalize(nets, learner, nets.critic.apply(learner.critic, traj.next_global_state))
+    done = jnp.logical_or(traj.terminal, traj.truncated)
+    # Without truncation bootstrapping every episode end stops the return (RESULTS.md: on sparse
+    # Navigation, bootstrapping from the never-trained final states let the values grow without bound).
+    ends_return = traj.terminal if config.mappo_truncation_bootstrap else done
+    advantage = gae_advantages(
+        traj.reward, old_value, next_value, ends_return, done, hp.gamma, config.mappo_gae_lambda
+    )
+    returns = advantage + old_value
+    if config.mappo_value_norm:
+        learner = learner.replace(value_norm=value_norm_update(learner.value_norm, returns))
         mean, std = value_norm_stats(learner.value_norm)
-        return values * std + mean
-
-    def log_probs(actor, obs, actions):
-        """[N, n_agents] log-probs of `actions` [N, n_agents, A] at obs [N, n_agents, obs_dim]."""
-        mean, std = policies(actor, jnp.swapaxes(obs, 0, 1))
-        return jnp.swapaxes(
-            gaussian_log_prob(jnp.swapaxes(actions, 0, 1), mean, std, action_mask[:, None]), 0, 1
-        )
-
-    def prepare(learner: MAPPOLearner, traj: Trajectory, hp: HParams) -> tuple[MAPPOLearner, Samples, dict]:
-        """GAE on the rollout (values denormalised), ValueNorm update, normalised targets and advantages."""
-        old_value = denormalize(learner, critic_net.apply(learner.critic, traj.global_state))  # [T, E]
-        next_value = denormalize(learner, critic_net.apply(learner.critic, traj.next_global_state))
-        done = jnp.logical_or(traj.terminal, traj.truncated)
-        # Without truncation bootstrapping every episode end stops the return (RESULTS.md: on sparse
-        # Navigation, bootstrapping from the never-trained final states let the values grow without bound).
-        ends_return = traj.terminal if config.mappo_truncation_bootstrap else done
-        advantage = gae_advantages(
-            traj.reward, old_value, next_value, ends_return, done, hp.gamma, config.mappo_gae_lambda
-        )
-        returns = advantage + old_value
-        if config.mappo_value_norm:
-            learner = learner.replace(value_norm=value_norm_update(learner.value_norm, returns))
-            mean, std = value_norm_stats(learner.value_norm)
-            # Targets AND the clipping centre in the updated normaliser's units: MAPPO's code centres the
-            # clip on the output under the previous statistics, a lag that let the values run away here.
-            target, old_value = (returns - mean) / std, (old_value - mean) / std
-        else:
-            target = returns
-        flat = lambda x: x.reshape((n_samples,) + x.shape[2:])
-        obs, actions = flat(traj.obs_history[..., -1, :]), flat(traj.actions)
-        advantage = flat(advantage)
-        advantage = (advantage - jnp.mean(advantage)) / (jnp.std(advantage) + 1e-5)
-        samples = Samples(
-            obs=obs, global_state=flat(traj.global_state), actions=actions,
-            old_log_prob=log_probs(learner.actor, obs, actions), advantage=advantage,
-            old_value=flat(old_value), target=flat(target),
-        )  # fmt: skip
-        return learner, samples, {"return_mean": jnp.mean(returns), "return_std": jnp.std(returns)}
-
-    def minibatch_update(learner: MAPPOLearner, mb: Samples, hp: HParams):
-        def actor_loss_fn(actor):
-            mean, std = policies(actor, jnp.swapaxes(mb.obs, 0, 1))  # [n_agents, B, A]
-            log_prob = gaussian_log_prob(jnp.swapaxes(mb.actions, 0, 1), mean, std, action_mask[:, None])
-            log_ratio = log_prob - mb.old_log_prob.T
-            ratio = jnp.exp(log_ratio)
-            objective = jax.vmap(ppo_clipped_objective, in_axes=(0, None, None))(
-                ratio, mb.advantage, config.mappo_clip
-            )
-            entropy = jnp.mean(gaussian_entropy(std, action_mask[:, None]), axis=-1)  # [n_agents]
-            loss = jnp.sum(-objective - config.mappo_entropy_coef * entropy)
-            stats = {
-                "policy_loss": -jnp.mean(objective),
-                "entropy": jnp.mean(entropy),
-                "approx_kl": jnp.mean((ratio - 1.0) - log_ratio),  # Schulman's k3 estimator, >= 0
-                "clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > config.mappo_clip).astype(jnp.float32)),
-                "policy_std": jnp.mean(std),
-            }
-            return loss, stats
-
-        def value_loss_fn(critic):
-            values = critic_net.apply(critic, mb.global_state)
-            loss = clipped_value_loss(
-                values, mb.old_value, mb.target, config.mappo_value_clip, config.mappo_huber_delta
-            )
-            return loss, jnp.mean(values)
-
-        actor_grads, stats = jax.grad(actor_loss_fn, has_aux=True)(learner.actor)
-        updates, actor_opt = jax.vmap(tx.update)(actor_grads, learner.actor_opt, learner.actor)
-        actor = jax.tree.map(jnp.add, learner.actor, updates)
-        (value_loss, value_mean), critic_grads = jax.value_and_grad(value_loss_fn, has_aux=True)(
-            learner.critic
-        )
-        updates, critic_opt = tx.update(critic_grads, learner.critic_opt, learner.critic)
-        critic = jax.tree.map(jnp.add, learner.critic, updates)
-        learner = learner.replace(actor=actor, actor_opt=actor_opt, critic=critic, critic_opt=critic_opt)
-        return learner, {**stats, "value_loss": value_loss, "value_mean": value_mean}
-
-    def update_rollout(learner: MAPPOLearner, traj: Trajectory, key: jax.Array, hp: HParams):
-        learner, samples, return_stats = prepare(learner, traj, hp)
-
-        def epoch(learner, k):
-            order = jax.random.permutation(k, n_samples).reshape(config.mappo_minibatches, batch)
-            minibatches = jax.tree.map(lambda x: x[order], samples)  # leading [n_minibatches, batch]
-            return jax.lax.scan(lambda lr, mb: minibatch_update(lr, mb, hp), learner, minibatches)
-
-        learner, metrics = jax.lax.scan(epoch, learner, jax.random.split(key, config.mappo_epochs))
-        return learner, {**jax.tree.map(jnp.mean, metrics), **return_stats}
-
-    return Algorithm(
-        name="mappo", init=init, act=act, update=None, metric_names=METRICS,
-        rollout_length=config.mappo_rollout_length, update_rollout=update_rollout,
+        # Targets AND the clipping centre in the updated normaliser's units: MAPPO's code centres the
+        # clip on the output under the previous statistics, a lag that let the values run away here.
+        target, old_value = (returns - mean) / std, (old_value - mean) / std
+    else:
+        target = returns
+    flat = lambda x: x.reshape((nets.n_samples,) + x.shape[2:])  # noqa: E731
+    obs, actions = flat(traj.obs_history[..., -1, :]), flat(traj.actions)
+    advantage = flat(advantage)
+    advantage = (advantage - jnp.mean(advantage)) / (jnp.std(advantage) + 1e-5)
+    samples = Samples(
+        obs=obs, global_state=flat(traj.global_state), actions=actions,
+        old_log_prob=log_probs(nets, learner.actor, obs, actions), advantage=advantage,
+        old_value=flat(old_value), target=flat(target),
     )  # fmt: skip
+    return learner, samples, {"return_mean": jnp.mean(returns), "return_std": jnp.std(returns)}
+
+
+def actor_loss(nets: MAPPONets, actor: dict, mb: Samples) -> tuple[jax.Array, dict]:
+    """The agents' clipped surrogates minus the entropy bonus, summed over agents; with PPO's statistics."""
+    config, mask = nets.config, nets.action_mask[:, None]
+    mean, std = policies(nets, actor, jnp.swapaxes(mb.obs, 0, 1))  # [n_agents, B, A]
+    log_ratio = gaussian_log_prob(jnp.swapaxes(mb.actions, 0, 1), mean, std, mask) - mb.old_log_prob.T
+    ratio = jnp.exp(log_ratio)
+    objective = jax.vmap(ppo_clipped_objective, in_axes=(0, None, None))(
+        ratio, mb.advantage, config.mappo_clip
+    )
+    entropy = jnp.mean(gaussian_entropy(std, mask), axis=-1)  # [n_agents]
+    loss = jnp.sum(-objective - config.mappo_entropy_coef * entropy)
+    stats = {
+        "policy_loss": -jnp.mean(objective),
+        "entropy": jnp.mean(entropy),
+        "approx_kl": jnp.mean((ratio - 1.0) - log_ratio),  # Schulman's k3 estimator, >= 0
+        "clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > config.mappo_clip).astype(jnp.float32)),
+        "policy_std": jnp.mean(std),
+    }
+    return loss, stats
+
+
+def value_loss(nets: MAPPONets, critic: dict, mb: Samples) -> tuple[jax.Array, jax.Array]:
+    """The clipped Huber value loss on the normalised targets, and the mean value (a logged statistic)."""
+    values = nets.critic.apply(critic, mb.global_state)
+    config = nets.config
+    loss = clipped_value_loss(
+        values, mb.old_value, mb.target, config.mappo_value_clip, config.mappo_huber_delta
+    )
+    return loss, jnp.mean(values)
+
+
+def minibatch_update(nets: MAPPONets, learner: MAPPOLearner, mb: Samples, hp: HParams):
+    """One Adam step of the actors on `actor_loss` and of the critic on `value_loss`."""
+    actor_grads, stats = jax.grad(lambda a: actor_loss(nets, a, mb), has_aux=True)(learner.actor)
+    updates, actor_opt = jax.vmap(nets.tx.update)(actor_grads, learner.actor_opt, learner.actor)
+    actor = jax.tree.map(jnp.add, learner.actor, updates)
+    (loss, value_mean), critic_grads = jax.value_and_grad(lambda c: value_loss(nets, c, mb), has_aux=True)(
+        learner.critic
+    )
+    updates, critic_opt = nets.tx.update(critic_grads, learner.critic_opt, learner.critic)
+    critic = jax.tree.map(jnp.add, learner.critic, updates)
+    learner = learner.replace(actor=actor, actor_opt=actor_opt, critic=critic, critic_opt=critic_opt)
+    return learner, {**stats, "value_loss": loss, "value_mean": value_mean}
+
+
+def update_rollout(nets: MAPPONets, learner: MAPPOLearner, traj: Trajectory, key: jax.Array, hp: HParams):
+    """`prepare`, then `mappo_epochs` epochs over shuffled minibatches of the rollout."""
+    config = nets.config
+    learner, samples, return_stats = prepare(nets, learner, traj, hp)
+
+    def epoch(learner, k):
+        order = jax.random.permutation(k, nets.n_samples).reshape(config.mappo_minibatches, nets.minibatch)
+        minibatches = jax.tree.map(lambda x: x[order], samples)  # leading [n_minibatches, batch]
+        return jax.lax.scan(lambda lr, mb: minibatch_update(nets, lr, mb, hp), learner, minibatches)
+
+    learner, metrics = jax.lax.scan(epoch, learner, jax.random.split(key, config.mappo_epochs))
+    return learner, {**jax.tree.map(jnp.mean, metrics), **return_stats}
 
 
 def _check_minibatches(config: Config) -> None:

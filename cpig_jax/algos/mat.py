@@ -11,21 +11,22 @@ the per-agent values on the shared team reward, normalised per rollout; the clip
 conditional ratio pi(a^m | o, a^{1:m-1}) / pi_old (or, `mat_ratio="joint"`, on the joint action's ratio with
 the agents' mean advantage); MAT's clipped Huber value loss on ValueNorm-normalised returns; one Adam over
 encoder and decoder. The std is state-independent, std = 0.5 sigmoid(w) with w a learnt vector started at 1
-(MAT's code names w `log_std`). The GAE, surrogate, value-loss, ValueNorm and Gaussian pieces are MAPPO's
-(`cpig_jax.algos.mappo`). Settings and choices: docs/algorithms.md.
+(MAT's code names w `log_std`). The GAE, surrogate, value-loss, ValueNorm and Gaussian pieces are
+MAPPO's (`cpig_jax.rl.ppo`). Settings and choices: docs/algorithms.md.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
-from cpig_jax.algos.base import Algorithm, Trajectory
+from cpig_jax.algos.base import Algorithm, Trajectory, bind_steps, env_sizes
 from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.core.optim import adam, init_opt
 from cpig_jax.core.settings import (
@@ -271,95 +272,128 @@ class Samples:
     target: jax.Array  # [N, n_agents]
 
 
-def make_mat(config: Config, env: MultiAgentEnv) -> Algorithm:
-    """MAT behind the `Algorithm` interface. About 90 lines, as `make_mappo`: a bundle of short closures that
-    only bind the network and the settings; the losses are the module-level functions above and MAPPO's."""
-    n_agents, obs_dim, act_dim = env.n_agents, env.obs_dim, env.act_dim
-    action_mask = jnp.asarray(env.action_mask, jnp.float32)
-    net = MultiAgentTransformer(act_dim, config.mat_n_block, config.mat_n_embd, config.mat_n_head)
+class MATNets(NamedTuple):
+    """MAT's network, optimiser and static sizes: what its steps read besides the learner state."""
+
+    config: Config
+    net: MultiAgentTransformer
+    tx: optax.GradientTransformation  # one Adam over encoder and decoder
+    action_mask: jax.Array  # [n_agents, act_dim], float32
+    n_agents: int
+    obs_dim: int
+    act_dim: int
+    state_dim: int
+    n_samples: int  # samples per rollout: n_envs x mat_rollout_length
+    minibatch: int  # samples per minibatch
+
+
+def make_nets(config: Config, env: MultiAgentEnv) -> MATNets:
     n_samples = config.n_envs * config.mat_rollout_length
-    batch = n_samples // config.mat_minibatches
-    tx = adam(config.mat_grad_clip)  # one Adam over encoder and decoder
+    sizes = env_sizes(env)
+    return MATNets(
+        config=config,
+        net=MultiAgentTransformer(env.act_dim, config.mat_n_block, config.mat_n_embd, config.mat_n_head),
+        tx=adam(config.mat_grad_clip),
+        n_samples=n_samples,
+        minibatch=n_samples // config.mat_minibatches,
+        **{**sizes, "action_mask": sizes["action_mask"].astype(jnp.float32)},
+    )
 
-    def init(key: jax.Array, hp: HParams) -> MATLearner:
-        params = net.init(key, jnp.zeros((1, n_agents, obs_dim)), jnp.zeros((1, n_agents, act_dim)))
-        return MATLearner(params=params, opt=init_opt(tx, params, hp.actor_lr), value_norm=init_value_norm())
 
-    def act(learner, obs_history, global_state, key, hp, explore: bool) -> jax.Array:
-        del global_state, hp  # MAT's encoder reads the observations (MAT's default, encode_state off)
-        _, rep = net.apply(learner.params, obs_history[:, -1], method=MultiAgentTransformer.encode)
-        decode = lambda shifted, r: net.apply(learner.params, shifted, r, method=MultiAgentTransformer.decode)  # noqa: E731
-        noise = jax.random.normal(key, (n_agents, act_dim)) if explore else jnp.zeros((n_agents, act_dim))
-        actions, _ = sequential_decode(decode, rep, noise, action_mask)
-        # Exploring actions go out unclipped (their log-prob is exact; the env clips), as MAPPO here.
-        return actions if explore else jnp.clip(actions, -1.0, 1.0)
+def make_mat(config: Config, env: MultiAgentEnv) -> Algorithm:
+    """MAT behind the `Algorithm` interface: this module's steps bound to the network (`make_nets`)."""
+    algo = bind_steps(make_nets(config, env), "mat", METRICS, init=init, act=act, update=None,
+                      update_rollout=update_rollout)  # fmt: skip
+    return algo._replace(rollout_length=config.mat_rollout_length)
 
-    evaluate = lambda params, obs, actions: evaluate_actions(net, params, obs, actions, action_mask)  # noqa: E731
 
-    def denormalize(learner: MATLearner, values: jax.Array) -> jax.Array:
-        mean, std = value_norm_stats(learner.value_norm)
-        return values * std + mean
+def init(nets: MATNets, key: jax.Array, hp: HParams) -> MATLearner:
+    obs, actions = jnp.zeros((1, nets.n_agents, nets.obs_dim)), jnp.zeros((1, nets.n_agents, nets.act_dim))
+    params = nets.net.init(key, obs, actions)
+    return MATLearner(params=params, opt=init_opt(nets.tx, params, hp.actor_lr), value_norm=init_value_norm())
 
-    def prepare(learner: MATLearner, traj: Trajectory, hp: HParams):
-        """Per-agent GAE on the team reward (values denormalised), ValueNorm update, normalised targets."""
-        obs = traj.obs_history[..., -1, :]  # [T, E, n, obs_dim]
-        encode = lambda o: net.apply(learner.params, o, method=MultiAgentTransformer.encode)[0]  # noqa: E731
-        old_value = denormalize(learner, encode(obs))  # [T, E, n]
-        next_value = denormalize(learner, encode(traj.next_obs))
-        done = jnp.logical_or(traj.terminal, traj.truncated)[..., None]
-        advantage = gae_advantages(
-            traj.reward[..., None], old_value, next_value, traj.terminal[..., None], done, hp.gamma,
-            config.mat_gae_lambda,
-        )  # fmt: skip
-        returns = advantage + old_value
-        value_norm = value_norm_update(learner.value_norm, returns)
-        mean, std = value_norm_stats(value_norm)
-        flat = lambda x: x.reshape((n_samples,) + x.shape[2:])  # noqa: E731
-        obs, actions, advantage = flat(obs), flat(traj.actions), flat(advantage)
-        samples = Samples(
-            obs=obs, actions=actions, old_log_prob=evaluate(learner.params, obs, actions)[1],
-            advantage=(advantage - jnp.mean(advantage)) / (jnp.std(advantage) + 1e-5),
-            old_value=flat((old_value - mean) / std), target=flat((returns - mean) / std),
-        )  # fmt: skip
-        stats = {"return_mean": jnp.mean(returns), "return_std": jnp.std(returns)}
-        return learner.replace(value_norm=value_norm), samples, stats
 
-    def loss_fn(params, mb: Samples):
-        values, log_prob, entropy, std = evaluate(params, mb.obs, mb.actions)
-        objective, ratios, log_ratio = mat_policy_objective(
-            log_prob, mb.old_log_prob, mb.advantage, config.mat_clip, config.mat_ratio
-        )
-        value_loss = clipped_value_loss(values, mb.old_value, mb.target, config.mat_clip, HUBER_DELTA)
-        loss = -objective - config.mat_entropy_coef * entropy + config.mat_value_loss_coef * value_loss
-        stats = {
-            "policy_loss": -objective, "value_loss": value_loss, "entropy": entropy,
-            "approx_kl": jnp.mean((ratios - 1.0) - log_ratio),  # Schulman's k3 estimator, >= 0
-            "clip_fraction": jnp.mean((jnp.abs(ratios - 1.0) > config.mat_clip).astype(jnp.float32)),
-            "policy_std": jnp.sum(std * jnp.max(action_mask, 0)) / jnp.sum(jnp.max(action_mask, 0)),
-            "value_mean": jnp.mean(values),
-        }  # fmt: skip
-        return loss, stats
+def act(nets: MATNets, learner, obs_history, global_state, key, hp, explore: bool) -> jax.Array:
+    del global_state, hp  # MAT's encoder reads the observations (MAT's default, encode_state off)
+    net, shape = nets.net, (nets.n_agents, nets.act_dim)
+    _, rep = net.apply(learner.params, obs_history[:, -1], method=MultiAgentTransformer.encode)
+    decode = lambda shifted, r: net.apply(learner.params, shifted, r, method=MultiAgentTransformer.decode)  # noqa: E731
+    noise = jax.random.normal(key, shape) if explore else jnp.zeros(shape)
+    actions, _ = sequential_decode(decode, rep, noise, nets.action_mask)
+    # Exploring actions go out unclipped (their log-prob is exact; the env clips), as MAPPO here.
+    return actions if explore else jnp.clip(actions, -1.0, 1.0)
 
-    def minibatch_update(learner: MATLearner, mb: Samples, hp: HParams):
-        grads, stats = jax.grad(loss_fn, has_aux=True)(learner.params, mb)
-        updates, opt = tx.update(grads, learner.opt, learner.params)
-        return learner.replace(params=jax.tree.map(jnp.add, learner.params, updates), opt=opt), stats
 
-    def update_rollout(learner: MATLearner, traj: Trajectory, key: jax.Array, hp: HParams):
-        learner, samples, return_stats = prepare(learner, traj, hp)
+def denormalize(learner: MATLearner, values: jax.Array) -> jax.Array:
+    mean, std = value_norm_stats(learner.value_norm)
+    return values * std + mean
 
-        def epoch(learner, k):
-            order = jax.random.permutation(k, n_samples).reshape(config.mat_minibatches, batch)
-            minibatches = jax.tree.map(lambda x: x[order], samples)
-            return jax.lax.scan(lambda lr, mb: minibatch_update(lr, mb, hp), learner, minibatches)
 
-        learner, metrics = jax.lax.scan(epoch, learner, jax.random.split(key, config.mat_epochs))
-        return learner, {**jax.tree.map(jnp.mean, metrics), **return_stats}
-
-    return Algorithm(
-        name="mat", init=init, act=act, update=None, metric_names=METRICS,
-        rollout_length=config.mat_rollout_length, update_rollout=update_rollout,
+def prepare(nets: MATNets, learner: MATLearner, traj: Trajectory, hp: HParams):
+    """Per-agent GAE on the team reward (values denormalised), ValueNorm update, normalised targets."""
+    net = nets.net
+    obs = traj.obs_history[..., -1, :]  # [T, E, n, obs_dim]
+    encode = lambda o: net.apply(learner.params, o, method=MultiAgentTransformer.encode)[0]  # noqa: E731
+    old_value = denormalize(learner, encode(obs))  # [T, E, n]
+    next_value = denormalize(learner, encode(traj.next_obs))
+    done = jnp.logical_or(traj.terminal, traj.truncated)[..., None]
+    advantage = gae_advantages(
+        traj.reward[..., None], old_value, next_value, traj.terminal[..., None], done, hp.gamma,
+        nets.config.mat_gae_lambda,
     )  # fmt: skip
+    returns = advantage + old_value
+    value_norm = value_norm_update(learner.value_norm, returns)
+    mean, std = value_norm_stats(value_norm)
+    flat = lambda x: x.reshape((nets.n_samples,) + x.shape[2:])  # noqa: E731
+    obs, actions, advantage = flat(obs), flat(traj.actions), flat(advantage)
+    old_log_prob = evaluate_actions(net, learner.params, obs, actions, nets.action_mask)[1]
+    samples = Samples(
+        obs=obs, actions=actions, old_log_prob=old_log_prob,
+        advantage=(advantage - jnp.mean(advantage)) / (jnp.std(advantage) + 1e-5),
+        old_value=flat((old_value - mean) / std), target=flat((returns - mean) / std),
+    )  # fmt: skip
+    stats = {"return_mean": jnp.mean(returns), "return_std": jnp.std(returns)}
+    return learner.replace(value_norm=value_norm), samples, stats
+
+
+def loss(nets: MATNets, params: dict, mb: Samples) -> tuple[jax.Array, dict]:
+    """MAT's PPO loss on one minibatch: clipped surrogate, entropy bonus and clipped value loss."""
+    config, mask = nets.config, nets.action_mask
+    values, log_prob, entropy, std = evaluate_actions(nets.net, params, mb.obs, mb.actions, mask)
+    objective, ratios, log_ratio = mat_policy_objective(
+        log_prob, mb.old_log_prob, mb.advantage, config.mat_clip, config.mat_ratio
+    )
+    value_loss = clipped_value_loss(values, mb.old_value, mb.target, config.mat_clip, HUBER_DELTA)
+    total = -objective - config.mat_entropy_coef * entropy + config.mat_value_loss_coef * value_loss
+    stats = {
+        "policy_loss": -objective, "value_loss": value_loss, "entropy": entropy,
+        "approx_kl": jnp.mean((ratios - 1.0) - log_ratio),  # Schulman's k3 estimator, >= 0
+        "clip_fraction": jnp.mean((jnp.abs(ratios - 1.0) > config.mat_clip).astype(jnp.float32)),
+        "policy_std": jnp.sum(std * jnp.max(mask, 0)) / jnp.sum(jnp.max(mask, 0)),
+        "value_mean": jnp.mean(values),
+    }  # fmt: skip
+    return total, stats
+
+
+def minibatch_update(nets: MATNets, learner: MATLearner, mb: Samples, hp: HParams):
+    """One Adam step of the whole transformer on `loss`."""
+    grads, stats = jax.grad(lambda p: loss(nets, p, mb), has_aux=True)(learner.params)
+    updates, opt = nets.tx.update(grads, learner.opt, learner.params)
+    return learner.replace(params=jax.tree.map(jnp.add, learner.params, updates), opt=opt), stats
+
+
+def update_rollout(nets: MATNets, learner: MATLearner, traj: Trajectory, key: jax.Array, hp: HParams):
+    """`prepare`, then `mat_epochs` epochs over shuffled minibatches of the rollout."""
+    config = nets.config
+    learner, samples, return_stats = prepare(nets, learner, traj, hp)
+
+    def epoch(learner, k):
+        order = jax.random.permutation(k, nets.n_samples).reshape(config.mat_minibatches, nets.minibatch)
+        minibatches = jax.tree.map(lambda x: x[order], samples)
+        return jax.lax.scan(lambda lr, mb: minibatch_update(nets, lr, mb, hp), learner, minibatches)
+
+    learner, metrics = jax.lax.scan(epoch, learner, jax.random.split(key, config.mat_epochs))
+    return learner, {**jax.tree.map(jnp.mean, metrics), **return_stats}
 
 
 MAT_RATIOS = ("agent", "joint")  # the PPO ratio forms of `mat_policy_objective`
