@@ -14,7 +14,9 @@ import pytest
 from flax import struct
 
 from cpig_jax.algos.cmae import goals, simhash
-from cpig_jax.algos.cmae.learner import CMAELatent, make_cmae_parts
+from cpig_jax.algos.cmae import learner as cmae
+from cpig_jax.algos.cmae.learner import CMAELatent, make_cmae, make_hasher
+from cpig_jax.algos.harl import hatd3
 from cpig_jax.core.config import Config, ConfigError, make_hparams, paper_config, validate
 from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
 from cpig_jax.core.types import Batch
@@ -245,18 +247,44 @@ def point_batch(env, key, goal, batch_size):
     )  # fmt: skip
 
 
+def test_update_explore_trains_only_the_exploration_learner_on_the_goal_reward():
+    """`update_explore` alone: its reward is the goal reward of each step's reached state (by
+    `goals.goal_reward`, 1 in the goal cell), it changes the exploration learner's critic and leaves the task
+    learner and the counts alone; `update` is HATD3's task step and `update_explore` from split keys."""
+    env = PointEnv()
+    config = Config(algo="cmae", harl_hidden=(16, 16), cmae_hash_bits=2, cmae_hash_scale=0.5, history_len=1)
+    nets = cmae.make_nets(config, env)
+    hp = make_hparams(config)
+    learner = cmae.init(nets, jax.random.key(0), hp)
+    pair = simhash.default_projections(2).index((0, 1))
+    goal = goals.Goal(jnp.int32(pair), simhash.code_in(nets.hasher, jnp.array([0.3, 0.3]), jnp.int32(pair)))
+    batch = point_batch(env, jax.random.key(3), goal, 64)
+    explored, _, reward = cmae.update_explore(nets, learner, batch, jax.random.key(4), hp)
+    np.testing.assert_array_equal(reward, goals.goal_reward(nets.hasher, batch.nstep_global_state, goal))
+    assert 0.0 < float(jnp.mean(reward)) < 1.0  # with 2 bits (4 cells), some steps end in the goal cell
+
+    def same(a, b):
+        return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+    assert same(explored.task, learner.task) and same(explored.counts, learner.counts)
+    assert not same(explored.explore.critic, learner.explore.critic)
+    both, metrics = cmae.update(nets, learner, batch, jax.random.key(5), hp)
+    task_key, explore_key = jax.random.split(jax.random.key(5))
+    assert same(both.task, hatd3.update(nets.task, learner.task, batch, task_key, hp)[0])
+    assert same(both.explore, cmae.update_explore(nets, learner, batch, explore_key, hp)[0].explore)
+    np.testing.assert_allclose(float(metrics["goal_reward"]), float(jnp.mean(reward)), rtol=1e-6)
+
+
 @pytest.mark.slow
 def test_exploration_policy_learns_to_reach_its_goal_cell():
     """Trained on the goal reward alone, the exploration actor steers into the goal cell from random starts
     far more often than the task actor (trained on the same batches with the env's zero reward)."""
     env = PointEnv()
     config = Config(algo="cmae", harl_hidden=(32, 32), cmae_hash_bits=4, cmae_hash_scale=0.5, history_len=1)
-    parts = make_cmae_parts(config, env)
+    parts, hasher = make_cmae(config, env), make_hasher(config, env)
     hp = make_hparams(config, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9)
     pair = simhash.default_projections(2).index((0, 1))
-    goal = goals.Goal(
-        jnp.int32(pair), simhash.code_in(parts.hasher, jnp.array([-0.23, -0.11]), jnp.int32(pair))
-    )
+    goal = goals.Goal(jnp.int32(pair), simhash.code_in(hasher, jnp.array([-0.23, -0.11]), jnp.int32(pair)))
 
     def train(learner, key):
         def one(learner, k):
@@ -281,7 +309,7 @@ def test_exploration_policy_learns_to_reach_its_goal_cell():
             return jax.lax.scan(step, pos, jax.random.split(k, 6))[0]
 
         ends = jax.vmap(roll)(starts, jax.random.split(key, 256))
-        return float(jnp.mean(goals.goal_reward(parts.hasher, ends, goal)))
+        return float(jnp.mean(goals.goal_reward(hasher, ends, goal)))
 
     explore_hits, task_hits = hit_rate(True, jax.random.key(2)), hit_rate(False, jax.random.key(2))
     print(f"goal cell reached after 6 steps: exploration {explore_hits:.3f}, task {task_hits:.3f}")

@@ -4,7 +4,9 @@ discriminator (MI) loss, the hierarchical policy's REINFORCE loss and the per-ep
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import types
 
 import jax
 import jax.numpy as jnp
@@ -196,9 +198,13 @@ def tiny_learner(settings=TINY):
     from cpig_jax.core.config import Config, make_hparams
 
     env = ToyEnv()
-    functions = cmaven.make_cmaven_functions(settings, env)
+    nets = cmaven.make_nets(settings, env)
+    steps = ("init", "episode_start", "act", "update", "update_q", "update_z_policy")
+    f = types.SimpleNamespace(
+        nets=nets, **{name: functools.partial(getattr(cmaven, name), nets) for name in steps}
+    )
     hp = make_hparams(Config(actor_lr=1e-2, critic_lr=1e-3))
-    return env, functions, hp, functions.init(jax.random.key(0), hp)
+    return env, f, hp, f.init(jax.random.key(0), hp)
 
 
 def hand_batch(env, z_index, reward, n=64):
@@ -293,6 +299,35 @@ def test_updates_fit_q_tot_to_terminal_rewards_and_move_pi_z_to_the_better_laten
     assert float(metrics["mi_loss"]) < 0.5 * math.log(2.0)
     p0 = float(jax.nn.softmax(f.nets.z_policy.apply(learner.z_policy, jnp.ones(3)))[0])
     assert p0 > 0.8, p0
+
+
+def test_steps_alone_touch_only_their_own_parts_and_update_averages_the_targets_by_tau():
+    """`update_q` changes the utilities, mixer and discriminator (and their optimiser) only; `update_z_policy`
+    the latent policy only; `update` is the two from the same learner, then the targets Polyak-averaged:
+    q_target' = (1 - tau) q_target + tau q_params' exactly."""
+    env, f, hp, learner = tiny_learner()
+    z_index = jnp.arange(64) % 2
+    batch = hand_batch(env, z_index, jnp.where(z_index == 0, 1.0, -1.0))
+    q_step, _ = f.update_q(learner, batch, jax.random.key(5), hp)
+    z_step, _ = f.update_z_policy(learner, batch, hp)
+    both, _ = f.update(learner, batch, jax.random.key(5), hp)
+
+    def same(a, b):
+        return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+    for part in ("utility", "mixer", "discriminator"):
+        assert not same(q_step.q_params[part], learner.q_params[part]), part
+    assert same(q_step.z_policy, learner.z_policy) and same(q_step.q_target, learner.q_target)
+    assert not same(z_step.z_policy, learner.z_policy)
+    assert same(z_step.q_params, learner.q_params) and same(z_step.q_target, learner.q_target)
+    assert same(both.q_params, q_step.q_params) and same(both.z_policy, z_step.z_policy)
+    tau = float(hp.tau)
+    for name in ("utility", "mixer"):
+        want = jax.tree.map(
+            lambda t, o: (1 - tau) * t + tau * o, learner.q_target[name], q_step.q_params[name]
+        )
+        for got, w in zip(jax.tree.leaves(both.q_target[name]), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(got, w, rtol=1e-6, atol=1e-7)
 
 
 def test_the_trainer_holds_z_fixed_within_each_episode_and_redraws_it_at_resets():

@@ -19,7 +19,6 @@ term would add a second exploration drive), and its learner is reused whole, twi
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -27,11 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from cpig_jax.algos.base import Algorithm
+from cpig_jax.algos.base import Algorithm, bind_steps
 from cpig_jax.algos.cmae import goals, simhash
 from cpig_jax.algos.harl import hatd3
 from cpig_jax.algos.harl.hatd3 import METRICS as HATD3_METRICS
-from cpig_jax.algos.harl.hatd3 import HATD3Learner, make_hatd3
+from cpig_jax.algos.harl.hatd3 import HATD3Learner
 from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.core.settings import ConfigError, Setting, positive, positive_int, unit_closed
 
@@ -97,15 +96,15 @@ def goal_batch(batch, features: jax.Array, goal_reward: jax.Array):
     return batch.replace(**widened, reward=goal_reward, nstep_reward=goal_reward)
 
 
-class CMAEParts(NamedTuple):
-    """CMAE's pure functions and its fixed hash (tests reach the hash and the hooks through this)."""
+class CMAENets(NamedTuple):
+    """CMAE's two HATD3 learners' networks (the task one on the env's spec, the exploration one on the
+    goal-widened spec), its fixed hash and the exploration schedule: what its steps read besides the
+    learner state."""
 
-    init: Callable
-    act: Callable
-    update: Callable
-    episode_start: Callable
-    observe: Callable
+    task: hatd3.HATD3Nets
+    explore: hatd3.HATD3Nets
     hasher: simhash.SimHash
+    schedule: tuple[float, float, int]  # cmae_explore_start, cmae_explore_end, cmae_explore_decay_steps
 
 
 def make_hasher(config, env) -> simhash.SimHash:
@@ -117,78 +116,104 @@ def make_hasher(config, env) -> simhash.SimHash:
     )  # fmt: skip
 
 
-def make_cmae_parts(config, env) -> CMAEParts:
-    """CMAE's functions; settings `cmae_*` (docs/algorithms.md) plus HATD3's for both learners."""
+def make_nets(config, env) -> CMAENets:
+    """CMAE's networks; settings `cmae_*` (docs/algorithms.md) plus HATD3's for both learners."""
     hasher = make_hasher(config, env)
-    n_proj, n_bits = hasher.n_projections, hasher.n_bits
-    goal_dim = n_proj + n_bits
-    task_algo = make_hatd3(config, env)
-    explore_algo = make_hatd3(config, GoalConditionedSpec.widen(env, goal_dim))
-    schedule = (config.cmae_explore_start, config.cmae_explore_end, config.cmae_explore_decay_steps)
-
-    def init(key: jax.Array, hp) -> CMAELearner:
-        task_key, explore_key = jax.random.split(key)
-        return CMAELearner(
-            task=task_algo.init(task_key, hp),
-            explore=explore_algo.init(explore_key, hp),
-            counts=simhash.init_counts(hasher),
-            observed=jnp.zeros((), jnp.int32),
-        )
-
-    def episode_start(learner: CMAELearner, obs, global_state, key: jax.Array, hp) -> CMAELatent:
-        """The episode's latent: explore with the scheduled probability; the goal from the current counts."""
-        del obs, global_state, hp  # the goal is shared by all agents and envs: it depends on the counts only
-        p = goals.explore_probability(learner.observed, *schedule)
-        return CMAELatent(jax.random.uniform(key) < p, goals.choose_goal(learner.counts, hasher.n_cells))
-
-    def observe(learner: CMAELearner, global_state: jax.Array, hp) -> CMAELearner:
-        """Count the states of one env step of every env: global_state [n_envs, state_dim]."""
-        del hp
-        counts = simhash.add_counts(learner.counts, simhash.codes(hasher, global_state))
-        return learner.replace(counts=counts, observed=learner.observed + global_state.shape[0])
-
-    def act(learner, obs_history, global_state, key, hp, explore: bool, latent: CMAELatent | None = None):
-        """Task actions; in a training env whose episode explores, the goal-conditioned exploration ones."""
-        task_key, explore_key = jax.random.split(key)
-        actions = task_algo.act(learner.task, obs_history, global_state, task_key, hp, explore)
-        if not explore or latent is None:  # evaluation (and acting without a latent) uses the task policy
-            return actions
-        features = goals.goal_features(latent.goal, n_proj, n_bits)
-        goal_history = append_goal(obs_history[None], features[None])[0]
-        goal_state = jnp.concatenate([global_state, features])
-        explore_actions = explore_algo.act(learner.explore, goal_history, goal_state, explore_key, hp, True)
-        return jnp.where(latent.explore, explore_actions, actions)
-
-    def update(learner: CMAELearner, batch, key: jax.Array, hp):
-        """One HATD3 update of each learner on the same batch: the task one on the env's reward, the
-        exploration one on the goal reward of the goal stored with each step."""
-        task_key, explore_key = jax.random.split(key)
-        task, metrics = task_algo.update(learner.task, batch, task_key, hp)
-        goal = batch.latent.goal
-        reward = goals.goal_reward(hasher, batch.nstep_global_state, goal)  # the reached (pre-reset) state
-        features = goals.goal_features(goal, n_proj, n_bits)
-        explore, explore_metrics = explore_algo.update(
-            learner.explore, goal_batch(batch, features, reward), explore_key, hp
-        )
-        metrics = {
-            **metrics,
-            "explore_critic_loss": explore_metrics["critic_loss"],
-            "explore_q_mean": explore_metrics["q_mean"],
-            "goal_reward": jnp.mean(reward),
-            "explore_probability": goals.explore_probability(learner.observed, *schedule),
-            "visited_cells": jnp.mean(simhash.distinct_cells(learner.counts).astype(jnp.float32)),
-        }
-        return learner.replace(task=task, explore=explore), metrics
-
-    return CMAEParts(init, act, update, episode_start, observe, hasher)
+    goal_dim = hasher.n_projections + hasher.n_bits
+    return CMAENets(
+        task=hatd3.make_nets(config, env),
+        explore=hatd3.make_nets(config, GoalConditionedSpec.widen(env, goal_dim)),
+        hasher=hasher,
+        schedule=(config.cmae_explore_start, config.cmae_explore_end, config.cmae_explore_decay_steps),
+    )
 
 
 def make_cmae(config, env) -> Algorithm:
-    parts = make_cmae_parts(config, env)
-    return Algorithm(
-        name="cmae", init=parts.init, act=parts.act, update=parts.update, metric_names=METRICS,
-        episode_start=parts.episode_start, observe=parts.observe,
+    """CMAE behind the `Algorithm` interface: this module's steps bound to the networks (`make_nets`)."""
+    return bind_steps(
+        make_nets(config, env), "cmae", METRICS, init=init, act=act, update=update,
+        episode_start=episode_start, observe=observe,
     )  # fmt: skip
+
+
+def goal_features(nets: CMAENets, goal: goals.Goal) -> jax.Array:
+    return goals.goal_features(goal, nets.hasher.n_projections, nets.hasher.n_bits)
+
+
+def init(nets: CMAENets, key: jax.Array, hp) -> CMAELearner:
+    task_key, explore_key = jax.random.split(key)
+    return CMAELearner(
+        task=hatd3.init(nets.task, task_key, hp),
+        explore=hatd3.init(nets.explore, explore_key, hp),
+        counts=simhash.init_counts(nets.hasher),
+        observed=jnp.zeros((), jnp.int32),
+    )
+
+
+def episode_start(nets: CMAENets, learner: CMAELearner, obs, global_state, key: jax.Array, hp) -> CMAELatent:
+    """The episode's latent: explore with the scheduled probability; the goal from the current counts."""
+    del obs, global_state, hp  # the goal is shared by all agents and envs: it depends on the counts only
+    p = goals.explore_probability(learner.observed, *nets.schedule)
+    return CMAELatent(jax.random.uniform(key) < p, goals.choose_goal(learner.counts, nets.hasher.n_cells))
+
+
+def observe(nets: CMAENets, learner: CMAELearner, global_state: jax.Array, hp) -> CMAELearner:
+    """Count the states of one env step of every env: global_state [n_envs, state_dim]."""
+    del hp
+    counts = simhash.add_counts(learner.counts, simhash.codes(nets.hasher, global_state))
+    return learner.replace(counts=counts, observed=learner.observed + global_state.shape[0])
+
+
+def act(
+    nets: CMAENets,
+    learner,
+    obs_history,
+    global_state,
+    key,
+    hp,
+    explore: bool,
+    latent: CMAELatent | None = None,
+):
+    """Task actions; in a training env whose episode explores, the goal-conditioned exploration ones."""
+    task_key, explore_key = jax.random.split(key)
+    actions = hatd3.act(nets.task, learner.task, obs_history, global_state, task_key, hp, explore)
+    if not explore or latent is None:  # evaluation (and acting without a latent) uses the task policy
+        return actions
+    features = goal_features(nets, latent.goal)
+    goal_history = append_goal(obs_history[None], features[None])[0]
+    goal_state = jnp.concatenate([global_state, features])
+    explore_actions = hatd3.act(
+        nets.explore, learner.explore, goal_history, goal_state, explore_key, hp, True
+    )
+    return jnp.where(latent.explore, explore_actions, actions)
+
+
+def update_explore(nets: CMAENets, learner: CMAELearner, batch, key: jax.Array, hp):
+    """One HATD3 update of the exploration learner on the goal reward of the goal stored with each step
+    (the reached, pre-reset state of the step scores it). Returns (learner, its metrics, the goal reward)."""
+    goal = batch.latent.goal
+    reward = goals.goal_reward(nets.hasher, batch.nstep_global_state, goal)
+    explore, metrics = hatd3.update(
+        nets.explore, learner.explore, goal_batch(batch, goal_features(nets, goal), reward), key, hp
+    )
+    return learner.replace(explore=explore), metrics, reward
+
+
+def update(nets: CMAENets, learner: CMAELearner, batch, key: jax.Array, hp):
+    """One HATD3 update of each learner on the same batch: the task one on the env's reward, the
+    exploration one on the goal reward (`update_explore`)."""
+    task_key, explore_key = jax.random.split(key)
+    task, metrics = hatd3.update(nets.task, learner.task, batch, task_key, hp)
+    explored, explore_metrics, reward = update_explore(nets, learner, batch, explore_key, hp)
+    metrics = {
+        **metrics,
+        "explore_critic_loss": explore_metrics["critic_loss"],
+        "explore_q_mean": explore_metrics["q_mean"],
+        "goal_reward": jnp.mean(reward),
+        "explore_probability": goals.explore_probability(learner.observed, *nets.schedule),
+        "visited_cells": jnp.mean(simhash.distinct_cells(learner.counts).astype(jnp.float32)),
+    }
+    return explored.replace(task=task), metrics
 
 
 def _check(config) -> None:

@@ -35,15 +35,15 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
-from cpig_jax.algos.base import Algorithm
+from cpig_jax.algos.base import Algorithm, bind_steps, env_sizes
 from cpig_jax.algos.cmaven.cem import cem_maximize, check_cem_sizes
 from cpig_jax.algos.cmaven.mixing import QMixer
 from cpig_jax.algos.registry import AlgorithmSpec, register
@@ -197,24 +197,36 @@ class CMAVENLearner:
     z_opt: tuple
 
 
-class Networks(NamedTuple):
+class CMAVENNets(NamedTuple):
+    """CMAVEN's networks, settings, optimiser and the env's sizes: what its steps read besides the learner."""
+
     utility: UtilityNet
     mixer: QMixer
     discriminator: MLP
     z_policy: MLP
+    settings: CMAVENSettings
+    tx: optax.GradientTransformation  # utilities + mixer + discriminator (critic_lr), pi_z (actor_lr)
+    action_mask: jax.Array  # [n_agents, act_dim]
+    n_agents: int
+    obs_dim: int
+    act_dim: int
+    state_dim: int
 
 
-def make_networks(s: CMAVENSettings, n_agents: int) -> Networks:
-    return Networks(
+def make_nets(s: CMAVENSettings, env: MultiAgentEnv) -> CMAVENNets:
+    return CMAVENNets(
         utility=UtilityNet(hidden=tuple(s.hidden)),
         mixer=QMixer(
-            n_agents=n_agents,
+            n_agents=env.n_agents,
             embed_dim=s.mixer_embed,
             hypernet_hidden=s.hypernet_hidden,
             init_scale=s.mixer_init_scale,
         ),
         discriminator=MLP(hidden=tuple(s.discrim_hidden), out_dim=s.n_latents, activation="relu"),
         z_policy=MLP(hidden=tuple(s.z_policy_hidden), out_dim=s.n_latents, activation="relu"),
+        settings=s,
+        tx=adam(s.grad_clip),
+        **env_sizes(env),
     )
 
 
@@ -233,18 +245,17 @@ def discriminator_input(state: jax.Array, probe_q: jax.Array) -> jax.Array:
     return jnp.concatenate([state, flat], axis=-1)
 
 
-def greedy_actions(
-    nets: Networks, s: CMAVENSettings, utility_params, obs: jax.Array, z: jax.Array, action_mask, key
-):
+def greedy_actions(nets: CMAVENNets, utility_params, obs: jax.Array, z: jax.Array, key: jax.Array):
     """CEM-greedy action of every agent's own utility: obs [..., n, O], z [..., K] -> CEMResult with
     action [..., n, A] and value [..., n] (the utilities there)."""
+    s, action_mask = nets.settings, nets.action_mask
     shape = obs.shape[:-1] + (action_mask.shape[-1],)
     score = lambda a: agent_utilities(nets.utility, utility_params, obs, a * action_mask, z)
     result = cem_maximize(score, key, shape, s.cem_samples, s.cem_elites, s.cem_iters, s.cem_init_std)
     return result._replace(action=result.action * action_mask)
 
 
-def mixed_q(nets: Networks, utility, mixer, obs, actions, global_state, z) -> jax.Array:
+def mixed_q(nets: CMAVENNets, utility, mixer, obs, actions, global_state, z) -> jax.Array:
     """Q_tot(s, a; z) of one utility + mixer set: obs [B, n, O], actions [B, n, A], global_state [B, S],
     z [B, K] -> [B]."""
     q = agent_utilities(nets.utility, utility, obs, actions, z)  # [B, n]
@@ -256,13 +267,13 @@ def q_sets(params: dict) -> list[tuple[str, str]]:
     return [("utility", "mixer")] + ([("utility2", "mixer2")] if "utility2" in params else [])
 
 
-def clipped_q_tot(nets: Networks, params: dict, obs, actions, global_state, z) -> jax.Array:
+def clipped_q_tot(nets: CMAVENNets, params: dict, obs, actions, global_state, z) -> jax.Array:
     """Q_tot of the one set, or the smaller of the twin sets' (clipped double Q: TD3, QT-Opt) -> [B]."""
     q_tots = [mixed_q(nets, params[u], params[m], obs, actions, global_state, z) for u, m in q_sets(params)]
     return functools.reduce(jnp.minimum, q_tots)
 
 
-def q_loss(nets: Networks, q_params: dict, batch, z: jax.Array, target: jax.Array, mi_weight: float):
+def q_loss(nets: CMAVENNets, q_params: dict, batch, z: jax.Array, target: jax.Array, mi_weight: float):
     """The agents' objective: TD loss of the mixed Q_tot(s, a; z) toward y (summed over the twin sets when
     there are two) plus `mi_weight` times the discriminator's cross-entropy on sigma_t of set 1 (MAVEN's
     `loss + mi_loss * discrim_loss`). Returns (loss, (td, mi, mean Q_tot of set 1))."""
@@ -285,113 +296,113 @@ def q_loss(nets: Networks, q_params: dict, batch, z: jax.Array, target: jax.Arra
     return td + mi_weight * mi, (td, mi, jnp.mean(q_tots[0]))
 
 
-class CMAVENFunctions(NamedTuple):
-    nets: Networks
-    init: Callable
-    episode_start: Callable
-    act: Callable
-    update: Callable
+def init_set(nets: CMAVENNets, utility_key: jax.Array, mixer_key: jax.Array) -> tuple[dict, dict]:
+    """One utility + mixer set: per-agent utilities (stacked on the agent axis) and the mixer."""
+    k = nets.settings.n_latents
+    inputs = (jnp.zeros((1, nets.obs_dim)), jnp.zeros((1, nets.act_dim)), jnp.zeros((1, k)))
+    utility = jax.vmap(lambda kk: nets.utility.init(kk, *inputs))(
+        jax.random.split(utility_key, nets.n_agents)
+    )
+    mixer = nets.mixer.init(mixer_key, jnp.zeros((1, nets.n_agents)), jnp.zeros((1, nets.state_dim + k)))
+    return utility, mixer
 
 
-def make_cmaven_functions(s: CMAVENSettings, env: MultiAgentEnv) -> CMAVENFunctions:
-    """Bind the settings and the env's sizes; returns the pure init / episode_start / act / update (a
-    factory of short closures, hence its length)."""
-    n_agents, obs_dim, act_dim, state_dim = env.n_agents, env.obs_dim, env.act_dim, env.state_dim
-    action_mask = jnp.asarray(env.action_mask)
-    nets = make_networks(s, n_agents)
-    k = s.n_latents
-
-    tx = adam(s.grad_clip)  # utilities + mixer + discriminator (critic_lr), pi_z (actor_lr)
-
-    def init_set(utility_key: jax.Array, mixer_key: jax.Array) -> tuple[dict, dict]:
-        """One utility + mixer set: per-agent utilities (stacked on the agent axis) and the mixer."""
-        inputs = (jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)), jnp.zeros((1, k)))
-        utility = jax.vmap(lambda kk: nets.utility.init(kk, *inputs))(jax.random.split(utility_key, n_agents))
-        mixer = nets.mixer.init(mixer_key, jnp.zeros((1, n_agents)), jnp.zeros((1, state_dim + k)))
-        return utility, mixer
-
-    def init(key: jax.Array, hp: HParams) -> CMAVENLearner:
-        utility_key, mixer_key, discrim_key, z_key = jax.random.split(key, 4)
-        utility, mixer = init_set(utility_key, mixer_key)
-        n_probes = probe_actions(act_dim).shape[0]
-        discriminator = nets.discriminator.init(discrim_key, jnp.zeros((1, state_dim + n_agents * n_probes)))
-        z_policy = nets.z_policy.init(z_key, jnp.zeros((1, state_dim)))
-        q_params = {"utility": utility, "mixer": mixer, "discriminator": discriminator}
-        if s.twin_q:  # a second set from its own keys
-            q_params["utility2"], q_params["mixer2"] = init_set(*jax.random.split(jax.random.fold_in(key, 1)))
-        return CMAVENLearner(
-            q_params=q_params,
-            q_target={name: q_params[name] for pair in q_sets(q_params) for name in pair},
-            z_policy=z_policy,
-            q_opt=init_opt(tx, q_params, hp.critic_lr),
-            z_opt=init_opt(tx, z_policy, hp.actor_lr),
+def init(nets: CMAVENNets, key: jax.Array, hp: HParams) -> CMAVENLearner:
+    utility_key, mixer_key, discrim_key, z_key = jax.random.split(key, 4)
+    utility, mixer = init_set(nets, utility_key, mixer_key)
+    n_probes = probe_actions(nets.act_dim).shape[0]
+    discriminator = nets.discriminator.init(
+        discrim_key, jnp.zeros((1, nets.state_dim + nets.n_agents * n_probes))
+    )
+    z_policy = nets.z_policy.init(z_key, jnp.zeros((1, nets.state_dim)))
+    q_params = {"utility": utility, "mixer": mixer, "discriminator": discriminator}
+    if nets.settings.twin_q:  # a second set from its own keys
+        q_params["utility2"], q_params["mixer2"] = init_set(
+            nets, *jax.random.split(jax.random.fold_in(key, 1))
         )
+    return CMAVENLearner(
+        q_params=q_params,
+        q_target={name: q_params[name] for pair in q_sets(q_params) for name in pair},
+        z_policy=z_policy,
+        q_opt=init_opt(nets.tx, q_params, hp.critic_lr),
+        z_opt=init_opt(nets.tx, z_policy, hp.actor_lr),
+    )
 
-    def episode_start(learner, obs, global_state, key, hp) -> Latent:
-        """Draw z ~ pi_z(. | s_0) for one env's new episode; the latent also keeps s_0 and log mu(z | s_0)."""
-        del obs, hp
-        logits = nets.z_policy.apply(learner.z_policy, global_state)
-        z_index = jax.random.categorical(key, logits)
-        log_prob = jax.nn.log_softmax(logits)[z_index]
-        return Latent(jax.nn.one_hot(z_index, k), global_state, log_prob)
 
-    def act(learner, obs_history, global_state, key, hp, explore: bool, latent: Latent) -> jax.Array:
-        """CEM-greedy actions of one env's agents under the episode's z; Gaussian noise when exploring."""
-        del global_state
-        cem_key, noise_key = jax.random.split(key)
-        z = latent.z
-        greedy = greedy_actions(
-            nets, s, learner.q_params["utility"], obs_history[:, -1], z, action_mask, cem_key
-        )
-        actions = greedy.action
-        if explore:  # FACMAC's COMIX: Gaussian noise (std 0.1) on the CEM action
-            actions = actions + hp.exploration_noise * jax.random.normal(noise_key, actions.shape)
-        return jnp.clip(actions, -1.0, 1.0) * action_mask
+def episode_start(nets: CMAVENNets, learner: CMAVENLearner, obs, global_state, key, hp) -> Latent:
+    """Draw z ~ pi_z(. | s_0) for one env's new episode; the latent also keeps s_0 and log mu(z | s_0)."""
+    del obs, hp
+    logits = nets.z_policy.apply(learner.z_policy, global_state)
+    z_index = jax.random.categorical(key, logits)
+    log_prob = jax.nn.log_softmax(logits)[z_index]
+    return Latent(jax.nn.one_hot(z_index, nets.settings.n_latents), global_state, log_prob)
 
-    def update(learner: CMAVENLearner, batch, key: jax.Array, hp: HParams):
-        latent = batch.latent
-        z = latent.z
-        # Double Q-learning (MAVEN's double_q): the online utilities pick a', the target ones value it.
-        next_actions = greedy_actions(
-            nets, s, learner.q_params["utility"], batch.next_obs, z, action_mask, key
-        ).action
-        next_q_tot = clipped_q_tot(
-            nets, learner.q_target, batch.next_obs, next_actions, batch.next_global_state, z
-        )
-        target = td_target(batch.reward, batch.terminal, next_q_tot, hp.gamma)
-        loss = lambda p: q_loss(nets, p, batch, z, target, s.mi_weight)
-        grads, (td, mi, q_tot_mean) = jax.grad(loss, has_aux=True)(learner.q_params)
-        updates, q_opt = tx.update(grads, learner.q_opt, learner.q_params)
-        q_params = jax.tree.map(jnp.add, learner.q_params, updates)
 
-        def z_loss(params):
-            logits = nets.z_policy.apply(params, latent.initial_state)
-            return z_policy_loss(
-                logits, jnp.argmax(z, axis=-1), latent.behaviour_log_prob, batch.reward, s.entropy_coef,
-                s.is_clip,
-            )  # fmt: skip
+def act(nets: CMAVENNets, learner, obs_history, global_state, key, hp, explore: bool, latent: Latent):
+    """CEM-greedy actions of one env's agents under the episode's z; Gaussian noise when exploring."""
+    del global_state
+    cem_key, noise_key = jax.random.split(key)
+    actions = greedy_actions(nets, learner.q_params["utility"], obs_history[:, -1], latent.z, cem_key).action
+    if explore:  # FACMAC's COMIX: Gaussian noise (std 0.1) on the CEM action
+        actions = actions + hp.exploration_noise * jax.random.normal(noise_key, actions.shape)
+    return jnp.clip(actions, -1.0, 1.0) * nets.action_mask
 
-        (z_pl, z_entropy), z_grads = jax.value_and_grad(z_loss, has_aux=True)(learner.z_policy)
-        z_updates, z_opt = tx.update(z_grads, learner.z_opt, learner.z_policy)
-        z_policy = jax.tree.map(jnp.add, learner.z_policy, z_updates)
-        online = {name: q_params[name] for name in learner.q_target}
-        learner = CMAVENLearner(
-            q_params=q_params,
-            q_target=tree_ema(learner.q_target, online, 1.0 - hp.tau),
-            z_policy=z_policy,
-            q_opt=q_opt,
-            z_opt=z_opt,
-        )
-        metrics = {
-            "td_loss": td,
-            "mi_loss": mi,
-            "q_tot_mean": q_tot_mean,
-            "z_policy_loss": z_pl,
-            "z_entropy": z_entropy,
-        }
-        return learner, metrics
 
-    return CMAVENFunctions(nets, init, episode_start, act, update)
+def update_q(nets: CMAVENNets, learner: CMAVENLearner, batch, key: jax.Array, hp: HParams):
+    """One step of the utilities, mixer(s) and discriminator on `q_loss` toward the double-Q target
+    (MAVEN's double_q: the online utilities pick a' by CEM, the target ones value it); the targets are left
+    alone (`update` averages them). Returns (learner, (td, mi, mean Q_tot))."""
+    z = batch.latent.z
+    next_actions = greedy_actions(nets, learner.q_params["utility"], batch.next_obs, z, key).action
+    next_q_tot = clipped_q_tot(
+        nets, learner.q_target, batch.next_obs, next_actions, batch.next_global_state, z
+    )
+    target = td_target(batch.reward, batch.terminal, next_q_tot, hp.gamma)
+    loss = lambda p: q_loss(nets, p, batch, z, target, nets.settings.mi_weight)  # noqa: E731
+    grads, stats = jax.grad(loss, has_aux=True)(learner.q_params)
+    updates, q_opt = nets.tx.update(grads, learner.q_opt, learner.q_params)
+    return learner.replace(q_params=jax.tree.map(jnp.add, learner.q_params, updates), q_opt=q_opt), stats
+
+
+def update_z_policy(nets: CMAVENNets, learner: CMAVENLearner, batch, hp: HParams):
+    """One step of the latent policy pi_z on `z_policy_loss`. Returns (learner, (loss, entropy))."""
+    s, latent = nets.settings, batch.latent
+
+    def z_loss(params):
+        logits = nets.z_policy.apply(params, latent.initial_state)
+        return z_policy_loss(
+            logits, jnp.argmax(latent.z, axis=-1), latent.behaviour_log_prob, batch.reward, s.entropy_coef,
+            s.is_clip,
+        )  # fmt: skip
+
+    (loss, entropy), grads = jax.value_and_grad(z_loss, has_aux=True)(learner.z_policy)
+    updates, z_opt = nets.tx.update(grads, learner.z_opt, learner.z_policy)
+    return learner.replace(z_policy=jax.tree.map(jnp.add, learner.z_policy, updates), z_opt=z_opt), (
+        loss,
+        entropy,
+    )
+
+
+def update(nets: CMAVENNets, learner: CMAVENLearner, batch, key: jax.Array, hp: HParams):
+    """`update_q`, `update_z_policy` (both from the learner before this update), then the Polyak targets."""
+    q_learner, (td, mi, q_tot_mean) = update_q(nets, learner, batch, key, hp)
+    z_learner, (z_pl, z_entropy) = update_z_policy(nets, learner, batch, hp)
+    online = {name: q_learner.q_params[name] for name in learner.q_target}
+    learner = CMAVENLearner(
+        q_params=q_learner.q_params,
+        q_target=tree_ema(learner.q_target, online, 1.0 - hp.tau),
+        z_policy=z_learner.z_policy,
+        q_opt=q_learner.q_opt,
+        z_opt=z_learner.z_opt,
+    )
+    metrics = {
+        "td_loss": td,
+        "mi_loss": mi,
+        "q_tot_mean": q_tot_mean,
+        "z_policy_loss": z_pl,
+        "z_entropy": z_entropy,
+    }
+    return learner, metrics
 
 
 def settings_of(config: Config) -> CMAVENSettings:
@@ -402,15 +413,9 @@ def settings_of(config: Config) -> CMAVENSettings:
 
 
 def make_cmaven(config: Config, env: MultiAgentEnv) -> Algorithm:
-    f = make_cmaven_functions(settings_of(config), env)
-    return Algorithm(
-        name="cmaven",
-        init=f.init,
-        act=f.act,
-        update=f.update,
-        metric_names=METRICS,
-        episode_start=f.episode_start,
-    )
+    """CMAVEN behind the `Algorithm` interface: this module's steps bound to the networks (`make_nets`)."""
+    nets = make_nets(settings_of(config), env)
+    return bind_steps(nets, "cmaven", METRICS, init=init, act=act, update=update, episode_start=episode_start)
 
 
 def _validate(config: Config) -> None:
