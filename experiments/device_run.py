@@ -117,7 +117,8 @@ PRESETS: dict[str, Preset] = {
         ("experiments/results/reproduce",),
     ),
     "smoke": Preset(
-        "tiny networks and loop on any device (tests/test_device_run.py): one HATD3 cell and a short run",
+        "tiny networks and loop on any device (tests/experiments/test_device_run.py): one HATD3 cell and a "
+        "short run",
         (
             Job("cells", (*REPRODUCE, "table1", "--smoke", "--envs", "navigation", "--algos", "hatd3",
                           "--steps", "200", "--seeds", "1", "--out", "{out}/cells", *NO_MD), budgeted=True),

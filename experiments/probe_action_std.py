@@ -4,7 +4,8 @@ CPIG's one-step consistency policy ignores z on sparse tasks from the first lear
 (`action_std_z` <= 0.005, experiments/results/diagnostics/README.md), while no reward has been seen and B+
 is empty, so only the Q term trains it. This probe asks whether a reference loss that acts before any
 reward would keep z in play: CPIG is trained from a fresh learner on ONE fixed replay batch of uniformly
-random actions (the toy env of the tests, `tests.test_action_std.toy_batch`; action std about 0.2) and
+random actions (the toy env of the tests, `tests.algos.cpig.test_action_std.toy_batch`; action std about
+0.2) and
 `action_std_z` is read after 1 and after N updates, for
 
 - the defaults (B+ needs R >= Q + 0.1 and R above the batch mean: empty before any reward),
@@ -30,7 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from cpig_jax.algos.cpig.learner import make_cpig  # noqa: E402
 from cpig_jax.core.config import Config, make_hparams  # noqa: E402
-from tests.test_action_std import NETS, toy_batch, updates_metrics  # noqa: E402
+from tests.algos.cpig.test_action_std import NETS, toy_batch, updates_metrics  # noqa: E402
 
 PAPER_BPLUS = dict(reference_margin=0.0, reference_baseline=False)
 READINGS = {

@@ -71,7 +71,7 @@ VARIANTS = {
 }
 DEFAULT_CELL_S = 60.0  # with --budget-s: a cell's expected time until one has finished (startup + compile)
 DEFAULT_GRACE_S = 60.0  # with --budget-s: running cells get SIGTERM this long before the budget ends
-# Tiny networks and loop for the CPU tests (as tests/test_cli.py's TINY).
+# Tiny networks and loop for the CPU tests (as tests/cli/test_cli.py's TINY).
 SMOKE_SET = {
     "warmup_steps": "100",
     "batch_size": "16",

@@ -1,11 +1,11 @@
 """How far capped MJX solvers move each MuJoCo task from MuJoCo's C stepping with the asset's own solver.
 
 For each env and each (solver_iterations, ls_iterations) cap: the env (float32 MJX, capped) is rolled out
-from the reset state and random actions of tests/test_mamujoco_parity.py, against `mujoco.mj_step` (float64
-C) of the asset's uncapped model; reported are the max qpos / qvel error over the parity test's horizon, the
-max one-env-step error from each C state of that trajectory (C's warm start given to MJX), and the median
-wall time of one jitted batch-1 env step on this machine (for ranking only; `experiments/bench.py envs-mjx`
-times throughput). "asset" is the asset's own solver (solver_iterations=0).
+from the reset state and random actions of tests/envs/test_mamujoco_parity.py, against `mujoco.mj_step`
+(float64 C) of the asset's uncapped model; reported are the max qpos / qvel error over the parity test's
+horizon, the max one-env-step error from each C state of that trajectory (C's warm start given to MJX), and
+the median wall time of one jitted batch-1 env step on this machine (for ranking only; `experiments/bench.py
+envs-mjx` times throughput). "asset" is the asset's own solver (solver_iterations=0).
 
 Usage: python experiments/solver_caps.py [--envs halfcheetah_2x3,...] [--caps 1x4,2x4,...] [--steps 100]
 """

@@ -1,4 +1,4 @@
-"""One learning test's run (tests/test_learning_baselines.py: dense Navigation, its small networks and
+"""One learning test's run (tests/algos/test_learning_baselines.py: dense Navigation, its small networks and
 budget) for several seeds and sweep points at once, vmapped, with the learner's metrics per chunk.
 
 A static override (networks, batch, updates per step, any algorithm setting) is one compile; the traced
@@ -26,8 +26,8 @@ if __package__ in (None, ""):  # run as a file: import this checkout's packages
 
 import envs  # noqa: E402
 from cpig_jax.core.config import Config, ConfigError, make_hparams, validate  # noqa: E402
+from tests.algos.test_learning_baselines import LAST, MARGIN, SETTINGS  # noqa: E402
 from tests.learning_utils import random_policy_return, train_points  # noqa: E402
-from tests.test_learning_baselines import LAST, MARGIN, SETTINGS  # noqa: E402
 
 HPARAM_KEYS = ("gamma", "actor_lr", "critic_lr")  # SETTINGS entries the tests pass as traced values
 

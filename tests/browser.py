@@ -1,4 +1,4 @@
-"""Headless Chromium for the page tests (tests/test_render.py, tests/test_report.py).
+"""Headless Chromium for the page tests (tests/viz/test_render.py, tests/viz/test_report.py).
 
 `make install` installs Debian's `chromium` (as root; it prints the command otherwise); a test that needs
 it is skipped, naming the package, only where it is absent, and fails instead under CI (CI=true), whose

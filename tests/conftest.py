@@ -22,8 +22,8 @@ import pytest
 
 # LLVM optimisation level 1 instead of XLA's default for the CPU code of every test program (this process,
 # xdist workers and subprocesses inherit XLA_FLAGS; set before any backend starts). Measured 2026-12-18 on
-# the 2-core CI-class machine: tests/test_trainer.py 176 s -> 64 s (157 s -> 46 s of XLA compiling), CPIG's
-# learning test 150 s -> 113 s. Level 0 compiles faster still but runs the learning tests 3.5x slower
+# the 2-core CI-class machine: tests/core/test_trainer.py 176 s -> 64 s (157 s -> 46 s of XLA compiling),
+# CPIG's learning test 150 s -> 113 s. Level 0 compiles faster still but runs the learning tests 3.5x slower
 # (525 s). Only code generation changes; the numbers stay within float32 rounding (the golden-metrics test
 # passes). An XLA_FLAGS that already names the level wins.
 OPT_FLAG = "--xla_backend_optimization_level"

@@ -177,7 +177,9 @@ def test_every_module_sits_in_a_role_folder():
     assert folders == {name for layer in LAYERS for name in layer}
     for init in (ROOT / "cpig_jax").rglob("__init__.py"):
         if "viewer_js" not in init.parts:
-            assert ast.get_docstring(ast.parse(init.read_text())), f"{init}: no docstring saying what it holds"
+            assert ast.get_docstring(ast.parse(init.read_text())), (
+                f"{init}: no docstring saying what it holds"
+            )
 
 
 def test_no_module_imports_from_a_later_layer():

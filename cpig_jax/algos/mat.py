@@ -6,12 +6,12 @@ value V(o_hat^m) per agent; a decoder generates the joint action agent by agent:
 the encoder's output and the actions of agents 1..m-1 only (a causal mask over the action tokens, shifted by
 one with a zero start token). Acting decodes sequentially (a `lax.fori_loop` over the static agent count);
 training re-evaluates stored joint actions in one teacher-forced pass with the same mask, which gives the
-same log-probs (tests/test_mat.py). The update is MAT's PPO (paper eq. 4-5): per-agent GAE advantages from
-the per-agent values on the shared team reward, normalised per rollout; the clipped surrogate on each agent's
-conditional ratio pi(a^m | o, a^{1:m-1}) / pi_old (or, `mat_ratio="joint"`, on the joint action's ratio with
-the agents' mean advantage); MAT's clipped Huber value loss on ValueNorm-normalised returns; one Adam over
-encoder and decoder. The std is state-independent, std = 0.5 sigmoid(w) with w a learnt vector started at 1
-(MAT's code names w `log_std`). The GAE, surrogate, value-loss, ValueNorm and Gaussian pieces are
+same log-probs (tests/algos/test_mat.py). The update is MAT's PPO (paper eq. 4-5): per-agent GAE advantages
+from the per-agent values on the shared team reward, normalised per rollout; the clipped surrogate on each
+agent's conditional ratio pi(a^m | o, a^{1:m-1}) / pi_old (or, `mat_ratio="joint"`, on the joint action's
+ratio with the agents' mean advantage); MAT's clipped Huber value loss on ValueNorm-normalised returns; one
+Adam over encoder and decoder. The std is state-independent, std = 0.5 sigmoid(w) with w a learnt vector
+started at 1 (MAT's code names w `log_std`). The GAE, surrogate, value-loss, ValueNorm and Gaussian pieces are
 MAPPO's (`cpig_jax.rl.ppo`). Settings and choices: docs/algorithms.md.
 """
 

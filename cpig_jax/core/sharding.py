@@ -15,8 +15,8 @@ before anything else touches JAX, then `run_mesh(devices=jax.devices())` over al
 jitted chunk is unchanged. Every process builds the same full host values (keys, hparams: they are cheap)
 and `shard_runs` puts each process's shards on its own devices; `gather_runs` brings metrics (or any
 run-sharded tree) back whole to every process (`process_allgather`). Tested with 2 processes x 2 CPU devices
-on one machine (tests/test_multihost.py); `run.py` itself is single-process (its checkpoints and outputs are
-written by one process from fully addressable arrays), so a multi-host run is driven by a script like that
+on one machine (tests/core/test_multihost.py); `run.py` itself is single-process (its checkpoints and outputs
+are written by one process from fully addressable arrays), so a multi-host run is driven by a script like that
 test's worker for now.
 """
 

@@ -5,7 +5,7 @@ latest, or the one saved at env step `step`). `play_episodes` runs `n` evaluatio
 one jitted scan, exactly as `Trainer.evaluate` does: the same key splits, the algorithm's own `act` with
 `explore=False` (intention mask M = 1, no exploration noise, CPIG's critic-based choice among
 `eval_candidates` samples), the same env stepping; so the mean return of the played episodes is the
-evaluation return the trainer reports for that key (tests/test_render.py checks it).
+evaluation return the trainer reports for that key (tests/viz/test_render.py checks it).
 
 Besides the returns it keeps, per step, a small snapshot of the env state (MPE: the whole state; MJX: qpos
 and qvel, and the task's other fields, instead of the whole mjx.Data), each agent's intention code (the
@@ -27,15 +27,22 @@ import numpy as np
 from flax import struct
 
 import envs
-from cpig_jax.runs import checkpoint
-from cpig_jax.runs import spec as run_spec
-from cpig_jax.algos.cpig import intention
 from cpig_jax.algos import make_algorithm
 from cpig_jax.algos.base import Algorithm
+from cpig_jax.algos.cpig import intention
+from cpig_jax.core.config import Config, make_hparams
+from cpig_jax.core.trainer import (
+    TrainState,
+    make_trainer,
+    push_history,
+    reset_rollout,
+    seed_keys,
+    stack_hparams,
+)
+from cpig_jax.runs import checkpoint
+from cpig_jax.runs import spec as run_spec
 from cpig_jax.runs.checkpoint import CheckpointError
 from cpig_jax.runs.spec import RunSpec, identity_of
-from cpig_jax.core.config import Config, make_hparams
-from cpig_jax.core.trainer import TrainState, make_trainer, push_history, reset_rollout, seed_keys, stack_hparams
 from envs.core import MultiAgentEnv, tree_where
 
 

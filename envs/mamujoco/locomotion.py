@@ -26,7 +26,7 @@ LOCAL_CATEGORIES = (("qpos", "qvel"), ("qpos",))
 BODY_WIDTH = {"cinert": 10, "cvel": 6, "cfrc_ext": 6}
 # Each task's default MJX solver caps (solver_iterations, ls_iterations; HALFCHEETAH_SOLVER, HOPPER_SOLVER,
 # HUMANOID_SOLVER in their files) are the cheapest measured setting that keeps it within
-# tests/test_mamujoco_parity.py's bounds of MuJoCo's C stepping with the asset's own solver (100 / 50;
+# tests/envs/test_mamujoco_parity.py's bounds of MuJoCo's C stepping with the asset's own solver (100 / 50;
 # humanoid's asset: 8 / 50). 0 (base.ASSET_SOLVER) keeps the asset's. See envs/mamujoco/README.md.
 
 # The options every locomotion task takes; Hopper and Humanoid add HEALTH_RULES.

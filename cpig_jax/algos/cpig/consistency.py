@@ -286,10 +286,10 @@ def reconstruction_reference_loss(
     n ~ U{2..M} and z ~ N(0, I) per sample; loss = lambda(k_n) * mean over action dims of
     (f_params(o, u + k_n z, k_n) - u)^2, u the reference action. Unlike the consistency form, every
     level k_2..k_M = T is pulled onto the reference action directly, so the one-step action f(o, u^T, T)
-    that the agents execute moves toward it (tests/test_consistency.py measures both forms). k_1 = eps is
-    left out: there f is the identity and the loss is 0 whatever the params. Same mean over action dims,
-    same lambda and the same unclipped online output as `reference_loss`; the trainer applies the B+ mask.
-    """
+    that the agents execute moves toward it (tests/algos/cpig/test_consistency.py measures both forms). k_1 =
+    eps is left out: there f is the identity and the loss is 0 whatever the params. Same mean over action
+    dims, same lambda and the same unclipped online output as `reference_loss`; the trainer applies the B+
+    mask. """
     if weighting not in WEIGHTINGS:
         raise ValueError(f"weighting={weighting!r} is not supported; allowed: {WEIGHTINGS}")
     noisy, tau = reconstruction_inputs(actions, key, schedule)

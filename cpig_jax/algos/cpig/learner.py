@@ -537,7 +537,7 @@ TRACED = (
 # CPIG-w/o-CP's reference loss is a plain MSE of its deterministic action toward the B+ action, full
 # behaviour cloning at every sample; at CPIG's alpha = 1 it cloned B+ (warm-up actions included) so hard
 # that the short dense-Navigation learning run ended at -23.19 (random -24.41); alpha 0.4: -21.86, 0.1:
-# -20.56 (tests/test_learning_baselines.py settings, seed 0, CPU, 2026-12-15). A choice, see README.
+# -20.56 (tests/algos/test_learning_baselines.py settings, seed 0, CPU, 2026-12-15). A choice, see README.
 _WO_CP_DEFAULTS = {"mpe": dict(alpha=0.1), "mujoco": dict(alpha=0.1)}
 # name -> (make_cpig keywords, per-env-family defaults): the variants share one learner and its settings.
 VARIANTS = {

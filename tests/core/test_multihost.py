@@ -1,10 +1,10 @@
 """Runs sharded over 2 processes x 2 CPU devices (jax.distributed) give the numbers of the same runs in one.
 
-Each worker is a child process (`python -m tests.test_multihost PID PORT OUT`) that joins a 2-process
+Each worker is a child process (`python -m tests.core.test_multihost PID PORT OUT`) that joins a 2-process
 cluster on localhost, shards 4 seeds over the 4 global devices (one run per device, 2 per process), trains
 a warm-up chunk and a learning chunk, and gathers the learner and the metrics back whole; process 0 saves
 them. The parent trains the same 4 seeds in one process on one device and compares (float32 rounding, as
-tests/test_sharding.py allows for a different per-device batch).
+tests/core/test_sharding.py allows for a different per-device batch).
 """
 
 import os
@@ -16,14 +16,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SEEDS = [0, 1, 2, 3]
 
 
 def build():
     from cpig_jax.core.config import Config, make_hparams
     from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
-    from tests.test_trainer import TINY
+    from tests.core.test_trainer import TINY
     from tests.toy_env import ToyEnv
 
     trainer = make_trainer(Config(**TINY), ToyEnv(episode_length=5))
@@ -58,7 +58,7 @@ def test_two_processes_equal_one_process(tmp_path):
         "JAX_PLATFORMS": "cpu",
         "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2",
     }
-    cmd = lambda pid: [sys.executable, "-m", "tests.test_multihost", str(pid), str(port), str(tmp_path)]
+    cmd = lambda pid: [sys.executable, "-m", "tests.core.test_multihost", str(pid), str(port), str(tmp_path)]
     pipes = dict(stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     workers = [subprocess.Popen(cmd(pid), cwd=ROOT, env=env, **pipes) for pid in (0, 1)]
     # The reference, in this process on one device, while the workers compile.

@@ -1,7 +1,7 @@
 """MAT (cpig_jax/algos/mat.py): the causal attention by hand, the decoder's autoregressive dependence (agent m
 sees earlier agents' actions only), teacher-forced parallel decoding against sequential decoding, the
 Gaussian head and the PPO objective by hand, the config / trainer path, and a learning test on dense
-Navigation like the other baselines' (tests/test_learning_baselines.py)."""
+Navigation like the other baselines' (tests/algos/test_learning_baselines.py)."""
 
 import math
 
@@ -15,7 +15,7 @@ from cpig_jax.algos import mat
 from cpig_jax.core.config import Config, ConfigError, make_hparams, paper_config, validate
 from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
 from experiments.bench import iteration_config
-from tests import test_learning_baselines as baselines
+from tests.algos import test_learning_baselines as baselines
 from tests.learning_utils import random_policy_return, train_evals
 from tests.toy_env import ToyEnv
 

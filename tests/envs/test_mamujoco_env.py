@@ -108,8 +108,8 @@ def test_solver_options_reach_the_mj_model_and_the_mjx_model(name):
     capped = envs.make(name, solver_iterations=3, ls_iterations=2)
     for m in (capped.mj_model.opt, capped.model.opt):
         assert (m.iterations, m.ls_iterations) == (3, 2)
-    # the defaults are each task's measured caps (DEFAULT_SOLVER, tests/test_mamujoco_parity.py holds them
-    # to C stepping of the asset's own solver) and are what env_options lists
+    # the defaults are each task's measured caps (DEFAULT_SOLVER, tests/envs/test_mamujoco_parity.py holds
+    # them to C stepping of the asset's own solver) and are what env_options lists
     default, options = envs.make(name), envs.env_options(name)
     assert (options["solver_iterations"], options["ls_iterations"]) == DEFAULT_SOLVER[name]
     for m in (default.mj_model.opt, default.model.opt):

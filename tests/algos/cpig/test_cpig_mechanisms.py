@@ -106,7 +106,7 @@ def test_self_reference_moves_executed_actions_toward_reference_actions():
     one-step actions on the B+ states end closer to 0.3 than w/o-SR's. Measured on CPU (2026-12-15, dense
     Navigation, defaults alpha = 1, reconstruction form): mean distance 1.95 (CPIG) vs 2.38 (w/o-SR), ratio
     0.82; with the old alpha = 0.05 it was 2.27 vs 2.38, and with the consistency form the pull does not
-    reach T (tests/test_consistency.py)."""
+    reach T (tests/algos/cpig/test_consistency.py)."""
     config, env, _, batch = warmup_batch("navigation", "dense")
     good = jnp.arange(batch.reward.shape[0]) % 2 == 0
     batch = batch.replace(
@@ -128,8 +128,8 @@ def test_self_reference_moves_executed_actions_toward_reference_actions():
 def test_reference_set_empty_before_any_reward_and_filled_after_one():
     """Sparse Reference: after 100 random steps no reward has been seen, every empirical return is 0, and
     B+ stays empty (the paper's R >= Q let about half of each batch in: R = 0, or the bootstrapped tail
-    value, against critic noise around 0; tests/test_losses.py has that rule's numbers). Then a rewarded
-    episode's transitions (R = 1 on a quarter of the batch) enter, and only they."""
+    value, against critic noise around 0; tests/algos/cpig/test_losses.py has that rule's numbers). Then a
+    rewarded episode's transitions (R = 1 on a quarter of the batch) enter, and only they."""
     _, _, buf, batch = warmup_batch("reference", "sparse")
     assert float(jnp.max(jnp.abs(buf.reward))) == 0.0  # the premise: no reward yet
     _, _, _, learner, run = trained("reference", "sparse", True)

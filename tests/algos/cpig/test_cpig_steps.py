@@ -13,7 +13,7 @@ import pytest
 
 from cpig_jax.algos.cpig import learner as cpig
 from cpig_jax.core.config import make_hparams
-from tests.test_cpig_mechanisms import HandCritic, warmup_batch
+from tests.algos.cpig.test_cpig_mechanisms import HandCritic, warmup_batch
 
 
 @functools.cache

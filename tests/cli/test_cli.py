@@ -28,7 +28,7 @@ from cpig_jax.runs import checkpoint, outputs, progress
 from cpig_jax.runs import spec as run_spec
 from tests.tiny_cli import TINY
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FOUR_SEEDS = [*TINY, "--seeds", "4"]
 
 

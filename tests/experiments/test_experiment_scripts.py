@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 # Scripts are the files with a main guard; library modules (reproduce_report.py) are imported by them.
 SCRIPTS = sorted(
     p.name for p in (REPO / "experiments").glob("*.py") if 'if __name__ == "__main__":' in p.read_text()

@@ -1,7 +1,7 @@
 """Runs sharded over 4 CPU devices give the numbers of the same runs on 1 device; bad device counts refused.
 
 The device count of the CPU backend is fixed when JAX starts (XLA_FLAGS), so the 4-device checks run in a
-child process: `python -m tests.test_sharding` runs `child_main` and exits non-zero on a failed check.
+child process: `python -m tests.core.test_sharding` runs `child_main` and exits non-zero on a failed check.
 The host-side checks that need no second device run here directly. The child trains CPIG, not the
 faster-compiling HATD3: HATD3's ReLU units flip on float rounding (a per-device batch of 1 run vs 4), and
 after a few Adam steps whole columns of its parameters differ by ~2%, which no tight tolerance survives;
@@ -19,7 +19,7 @@ import pytest
 from cpig_jax.cli.run import main
 from cpig_jax.core.sharding import check_runs_divisible, run_mesh
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 N_DEVICES = 4
 
 
@@ -57,7 +57,7 @@ def test_four_devices_equal_one_device_in_a_child_process():
         "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={N_DEVICES}",
     }
     proc = subprocess.run(
-        [sys.executable, "-m", "tests.test_sharding"], cwd=ROOT, env=env, capture_output=True, text=True,
+        [sys.executable, "-m", "tests.core.test_sharding"], cwd=ROOT, env=env, capture_output=True, text=True,
         timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-4000:]
@@ -82,7 +82,7 @@ def child_main() -> None:
     from cpig_jax.core.config import Config, make_hparams
     from cpig_jax.core.sharding import run_sharding, shard_runs, sharded_trainer
     from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
-    from tests.test_trainer import TINY
+    from tests.core.test_trainer import TINY
     from tests.toy_env import ToyEnv
 
     assert jax.local_device_count() == N_DEVICES, jax.devices()

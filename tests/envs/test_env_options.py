@@ -119,7 +119,7 @@ def test_set_options_keeps_parsed_values_as_attributes_and_reward_as_reward_type
 
 @pytest.mark.parametrize("name", ["navigation", "reference"])
 def test_registered_envs_check_through_the_helper(name):
-    # the MPE envs are cheap to build; the MuJoCo ones are covered by tests/test_mamujoco_env.py
+    # the MPE envs are cheap to build; the MuJoCo ones are covered by tests/envs/test_mamujoco_env.py
     with pytest.raises(ValueError, match=f"^{name}: reward='shaped' must be one of: dense, sparse$"):
         envs.make(name, reward="shaped")
     with pytest.raises(ValueError, match=f"^{name}: episode_length=0 must be an integer >= 1$"):

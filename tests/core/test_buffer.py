@@ -386,7 +386,7 @@ def test_constructor_names_the_bad_size(kwargs, match):
 
 
 # ----- golden: a sampled Batch from a fixed key is bit-identical to the one the pre-refactor code gave -----
-GOLDEN = Path(__file__).parent / "data" / "buffer_golden.npz"
+GOLDEN = Path(__file__).resolve().parents[1] / "data" / "buffer_golden.npz"
 # (history_len, n_step, observations stored): both observation paths, 1-step and n-step windows
 GOLDEN_CASES = ((3, 1, False), (3, 3, False), (2, 3, True))
 

@@ -1,6 +1,6 @@
 """`python -m cpig_jax.viz.render` and `run --tensorboard` on tiny CPU runs.
 
-One tiny Navigation run (2 seeds x 2 actor learning rates, the program tests/test_cli.py's sweep test
+One tiny Navigation run (2 seeds x 2 actor learning rates, the program tests/cli/test_cli.py's sweep test
 compiles, so the session's compilation cache has it) is trained with --tensorboard; an untrained Reacher4
 run directory (a checkpoint of a fresh state) stands for the MuJoCo path, whose pictures and viewer do not
 depend on training. The MuJoCo renderer and the Brax viewer run as subprocesses: MUJOCO_GL must be set
@@ -31,7 +31,7 @@ from cpig_jax.viz import render
 from tests import browser
 from tests.tiny_cli import TINY
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SWEEP = ["--seeds", "2", "--seed", "5", "--sweep", "actor_lr=1e-3,1e-2", "--steps", "200"]
 RUN_NAMES = ["seed=5,actor_lr=0.001", "seed=6,actor_lr=0.001", "seed=5,actor_lr=0.01", "seed=6,actor_lr=0.01"]
 

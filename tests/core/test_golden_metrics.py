@@ -19,7 +19,7 @@ import pytest
 from cpig_jax.cli.run import main
 from cpig_jax.rl.stochasticity import STD_METRICS
 
-DATA = Path(__file__).parent / "data" / "golden_metrics"
+DATA = Path(__file__).resolve().parents[1] / "data" / "golden_metrics"
 # The files log dense Navigation's sparse-reward metrics (eval_sparse_reward, ...) at the radius of their
 # day, 0.1; the calibrated default is 0.3 (experiments/calibrate_sparse.py), and it changes no training.
 OLD_SPARSE = ["--set", 'env_options={"cover_radius": 0.1}']

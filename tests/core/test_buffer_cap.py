@@ -14,7 +14,7 @@ from cpig_jax.core.buffer import make_replay_buffer
 from cpig_jax.core.config import Config
 from cpig_jax.runs import checkpoint
 from cpig_jax.runs.checkpoint import CheckpointError
-from tests.test_buffer import GAMMA, run
+from tests.core.test_buffer import GAMMA, run
 from tests.toy_env import ToyEnv
 
 IDENTITY = {"env": "toy", "algo": "cpig", "config": {}}

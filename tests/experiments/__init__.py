@@ -1,0 +1,1 @@
+"""Tests of the experiment scripts: reproduction driver, device runner, benchmarks, calibration."""

@@ -1,0 +1,1 @@
+"""Tests of network building blocks: Mish, orthogonal init, feature normalisation."""

@@ -1,0 +1,1 @@
+"""Tests of a run folder's checkpoints."""

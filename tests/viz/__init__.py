@@ -1,0 +1,1 @@
+"""Tests of rendering episodes and the report page."""
