@@ -1037,6 +1037,17 @@ def cost_columns(compiled) -> dict[str, float]:
     }
 
 
+def off_policy_only(command: str, algos: list[str]) -> None:
+    """Refuse on-policy algorithms before anything compiles: the censuses count one replay-batch update."""
+    on_policy = [a for a in algos if registry.get(a).on_policy]
+    if on_policy:
+        allowed = ", ".join(n for n in registry.names() if not registry.get(n).on_policy)
+        raise SystemExit(
+            f"{command}: --algos {','.join(on_policy)}: on-policy (no replay-batch update to count); "
+            f"allowed: {allowed}"
+        )
+
+
 def run_census_update(args: argparse.Namespace) -> list[dict]:
     """Launch-count proxy of one learner update: ops in the compiled HLO of `jax.jit(algo.update)`.
 
@@ -1046,6 +1057,7 @@ def run_census_update(args: argparse.Namespace) -> list[dict]:
     running kernels for the whole iteration (GPU profile, BENCHMARKS.md), so XLA's cost model of the same
     program (GFLOP, MB accessed: `cost_columns`) is the second proxy. Built with the paper's sizes (batch
     256, `time`'s section-1 config) on whatever backend JAX has, CPU included."""
+    off_policy_only("census-update", args.algos)
     rows, lines = [], []
     for env_name in args.envs:
         for algo_name in args.algos:
@@ -1144,6 +1156,7 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     so not the sum of the parts), and `per iteration` = outside update + updates_per_step x update is the
     kernel count one iteration launches. Each env's paper config for the algorithm, as
     `python -m cpig_jax.run --env ENV --algo ALGO` gives it (sparse reward)."""
+    off_policy_only("census-chunk", args.algos)
     rows = []
     lines = [
         "| env | algo | part | fusions | dots | custom calls | loops | gathers |",

@@ -77,3 +77,11 @@ def test_every_subcommand_has_help():
         with pytest.raises(SystemExit) as exit_:
             bench.main([name, "--help"])
         assert exit_.value.code == 0
+
+
+def test_censuses_refuse_on_policy_algorithms_before_compiling():
+    from experiments import bench
+
+    for sub in ("census-update", "census-chunk"):
+        with pytest.raises(SystemExit, match=r"--algos mappo,mat: on-policy .*allowed: cpig, "):
+            bench.main([sub, "--envs", "navigation", "--algos", "hatd3,mappo,mat", "--seeds", "1"])
