@@ -42,6 +42,7 @@ from cpig_jax.rl.ppo import (
     gaussian_entropy,
     gaussian_log_prob,
     init_value_norm,
+    minibatch_epochs,
     ppo_clipped_objective,
     value_norm_stats,
     value_norm_update,
@@ -121,7 +122,6 @@ class MAPPONets(NamedTuple):
     act_dim: int
     state_dim: int
     n_samples: int  # samples per rollout: n_envs x mappo_rollout_length
-    minibatch: int  # samples per minibatch
 
 
 def make_nets(config: Config, env: MultiAgentEnv) -> MAPPONets:
@@ -132,7 +132,6 @@ def make_nets(config: Config, env: MultiAgentEnv) -> MAPPONets:
         critic=ValueNet(hidden=tuple(config.mappo_hidden)),
         tx=adam(config.mappo_grad_clip),
         n_samples=n_samples,
-        minibatch=n_samples // config.mappo_minibatches,
         **env_sizes(env),
     )
 
@@ -279,12 +278,10 @@ def update_rollout(nets: MAPPONets, learner: MAPPOLearner, traj: Trajectory, key
     config = nets.config
     learner, samples, return_stats = prepare(nets, learner, traj, hp)
 
-    def epoch(learner, k):
-        order = jax.random.permutation(k, nets.n_samples).reshape(config.mappo_minibatches, nets.minibatch)
-        minibatches = jax.tree.map(lambda x: x[order], samples)  # leading [n_minibatches, batch]
-        return jax.lax.scan(lambda lr, mb: minibatch_update(nets, lr, mb, hp), learner, minibatches)
-
-    learner, metrics = jax.lax.scan(epoch, learner, jax.random.split(key, config.mappo_epochs))
+    step = lambda lr, mb: minibatch_update(nets, lr, mb, hp)  # noqa: E731
+    learner, metrics = minibatch_epochs(
+        step, learner, samples, key, config.mappo_epochs, config.mappo_minibatches
+    )
     return learner, {**jax.tree.map(jnp.mean, metrics), **return_stats}
 
 

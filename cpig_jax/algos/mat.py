@@ -47,6 +47,7 @@ from cpig_jax.rl.ppo import (
     gaussian_entropy,
     gaussian_log_prob,
     init_value_norm,
+    minibatch_epochs,
     ppo_clipped_objective,
     value_norm_stats,
     value_norm_update,
@@ -284,7 +285,6 @@ class MATNets(NamedTuple):
     act_dim: int
     state_dim: int
     n_samples: int  # samples per rollout: n_envs x mat_rollout_length
-    minibatch: int  # samples per minibatch
 
 
 def make_nets(config: Config, env: MultiAgentEnv) -> MATNets:
@@ -295,7 +295,6 @@ def make_nets(config: Config, env: MultiAgentEnv) -> MATNets:
         net=MultiAgentTransformer(env.act_dim, config.mat_n_block, config.mat_n_embd, config.mat_n_head),
         tx=adam(config.mat_grad_clip),
         n_samples=n_samples,
-        minibatch=n_samples // config.mat_minibatches,
         **{**sizes, "action_mask": sizes["action_mask"].astype(jnp.float32)},
     )
 
@@ -387,12 +386,10 @@ def update_rollout(nets: MATNets, learner: MATLearner, traj: Trajectory, key: ja
     config = nets.config
     learner, samples, return_stats = prepare(nets, learner, traj, hp)
 
-    def epoch(learner, k):
-        order = jax.random.permutation(k, nets.n_samples).reshape(config.mat_minibatches, nets.minibatch)
-        minibatches = jax.tree.map(lambda x: x[order], samples)
-        return jax.lax.scan(lambda lr, mb: minibatch_update(nets, lr, mb, hp), learner, minibatches)
-
-    learner, metrics = jax.lax.scan(epoch, learner, jax.random.split(key, config.mat_epochs))
+    step = lambda lr, mb: minibatch_update(nets, lr, mb, hp)  # noqa: E731
+    learner, metrics = minibatch_epochs(
+        step, learner, samples, key, config.mat_epochs, config.mat_minibatches
+    )
     return learner, {**jax.tree.map(jnp.mean, metrics), **return_stats}
 
 

@@ -99,3 +99,17 @@ def gaussian_log_prob(actions: jax.Array, mean: jax.Array, std: jax.Array, mask:
 def gaussian_entropy(std: jax.Array, mask: jax.Array) -> jax.Array:
     """Entropy of the diagonal Gaussian over the entries where mask = 1: sum (1/2 + log(2 pi)/2 + log std)."""
     return jnp.sum(mask * (0.5 + 0.5 * LOG_2PI + jnp.log(std)), axis=-1)
+
+
+def minibatch_epochs(step, learner, samples, key: jax.Array, n_epochs: int, n_minibatches: int):
+    """PPO's optimisation loop: `n_epochs` passes over `samples` (a pytree with a leading sample axis), each
+    in a fresh random order cut into `n_minibatches` equal minibatches, `step(learner, minibatch) ->
+    (learner, metrics)` on each in turn. Returns (learner, metrics stacked [n_epochs, n_minibatches])."""
+    n = jax.tree.leaves(samples)[0].shape[0]
+
+    def epoch(learner, k):
+        order = jax.random.permutation(k, n).reshape(n_minibatches, n // n_minibatches)
+        minibatches = jax.tree.map(lambda x: x[order], samples)  # leading [n_minibatches, batch]
+        return jax.lax.scan(step, learner, minibatches)
+
+    return jax.lax.scan(epoch, learner, jax.random.split(key, n_epochs))

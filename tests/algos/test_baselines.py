@@ -443,6 +443,18 @@ def test_mappo_minibatch_step_moves_log_probs_along_the_advantage_and_values_tow
     assert float(jnp.mean(jnp.abs(nets.critic.apply(new.critic, state) - 2.0))) < 0.5 * gap0
 
 
+def test_minibatch_epochs_visit_every_sample_once_per_epoch_in_fresh_orders():
+    """PPO's loop (`ppo.minibatch_epochs`): 2 epochs x 3 minibatches of 12 samples; the step sees each
+    sample exactly once per epoch, in minibatches of 4, and the two epochs' orders differ."""
+    samples = {"i": jnp.arange(12)}
+    step = lambda count, mb: (count + 1, mb["i"])  # noqa: E731
+    count, seen = ppo.minibatch_epochs(step, jnp.zeros((), jnp.int32), samples, jax.random.key(0), 2, 3)
+    assert int(count) == 6 and seen.shape == (2, 3, 4)
+    for epoch in seen:
+        assert sorted(np.asarray(epoch).ravel().tolist()) == list(range(12))
+    assert not np.array_equal(seen[0], seen[1])
+
+
 def test_on_policy_config_counts_and_validation():
     config = validate(Config(**TINY_ON_POLICY))
     assert config.on_policy and config.steps_per_iteration == 10 and config.iters_per_chunk == 2
