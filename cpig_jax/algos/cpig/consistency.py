@@ -289,7 +289,7 @@ def reconstruction_reference_loss(
     that the agents execute moves toward it (tests/algos/cpig/test_consistency.py measures both forms). k_1 =
     eps is left out: there f is the identity and the loss is 0 whatever the params. Same mean over action
     dims, same lambda and the same unclipped online output as `reference_loss`; the trainer applies the B+
-    mask. """
+    mask."""
     if weighting not in WEIGHTINGS:
         raise ValueError(f"weighting={weighting!r} is not supported; allowed: {WEIGHTINGS}")
     noisy, tau = reconstruction_inputs(actions, key, schedule)
