@@ -36,8 +36,8 @@ $(STAMP): pyproject.toml
 
 # A short default run that shows a learning curve: CPIG on dense Navigation, 2 seeds side by side, small
 # networks, 16 envs x 8 updates per iteration, 40-episode evaluations every 1600 env steps (2 warm-up
-# chunks, then 8 learning ones); eval return -23.7 +- 0.6 -> -20.2 +- 0.1. Measured on a fresh clone on the
-# idle 2-core machine (2026-12-18): 2 min 1 s, after 1 min 28 s of installing from pip's cache (README).
+# chunks, then 8 learning ones); eval return -23.7 +- 0.6 -> -19.3 +- 0.4 (2026-12-22, 5c69b1c, 2 min 19 s on
+# the 2-core machine); on a fresh clone (2026-12-18): 2 min 1 s, after 1 min 28 s of installing (README).
 RUN_ARGS ?= --env navigation --steps 16000 --seeds 2 --n-envs 16 --eval-every 1600 --eval-episodes 40 \
 	--set warmup_steps=3200 --set updates_per_step=8 --set batch_size=128 --set gamma=0.95 \
 	--set actor_lr=1e-3 --set critic_lr=1e-3 --set actor_hidden=64 --set critic_hidden=64,64 \
