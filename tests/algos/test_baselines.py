@@ -21,7 +21,7 @@ from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
 from cpig_jax.core.types import Trajectory, Transition
 from cpig_jax.nets.critics import TwinCritic
 from cpig_jax.nets.mlp import MLP
-from cpig_jax.rl import ppo
+from cpig_jax.rl import ppo, td
 from tests.toy_env import ToyEnv
 
 SMALL = dict(harl_hidden=(8, 8), mappo_hidden=(8,))
@@ -527,7 +527,7 @@ def test_hatd3_critic_loss_uses_the_nstep_target_hand_formula():
 def test_nstep_td_target_hand_values():
     # min Q = [2, 1, 4]: y = 2.75 + 0.125 * 2, 5 + 0.25 * 1, 3 + 0 * 4.
     next_q = jnp.array([[2.0, 5.0, 4.0], [3.0, 1.0, 6.0]])
-    y = hatd3.nstep_td_target(jnp.array([2.75, 5.0, 3.0]), jnp.array([0.125, 0.25, 0.0]), next_q)
+    y = td.nstep_td_target(jnp.array([2.75, 5.0, 3.0]), jnp.array([0.125, 0.25, 0.0]), next_q)
     np.testing.assert_allclose(y, [3.0, 5.25, 3.0])
 
 

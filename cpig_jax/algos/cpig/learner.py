@@ -349,9 +349,8 @@ def update_critics(nets: CPIGNets, learner: CPIGLearner, batch: Batch, next_q: j
     """Eq. 7 with clipped double-Q, n-step (module docstring): `next_q` is min_i Q_target_i at the
     state m steps ahead under the EMA policies' actions there (`bootstrap_q`). With n_step = 1 the
     n-step fields are r, gamma (1 - terminal), s' and o', so this is eq. 7 itself."""
-    # R^(n) + gamma^m (1 - terminal) min_i Q_target_i: hatd3.nstep_td_target's formula, not imported
-    # from there so that the registry keeps its order (CPIG's names first).
-    target = batch.nstep_reward + batch.nstep_discount * next_q
+    # `next_q` is the minimum over the twin targets already: one row for the n-step clipped double-Q target
+    target = td.nstep_td_target(batch.nstep_reward, batch.nstep_discount, next_q[None])
 
     def loss_fn(params):
         return td.critic_loss(nets.critic.apply(params, batch.global_state, batch.actions), target)

@@ -72,13 +72,6 @@ def deterministic_actor_loss(q1: jax.Array) -> jax.Array:
     return -jnp.mean(q1)
 
 
-def nstep_td_target(nstep_reward: jax.Array, nstep_discount: jax.Array, next_q: jax.Array) -> jax.Array:
-    """HARL's n-step clipped double-Q target: y = R^(n) + discount * min_j Q_target_j(s_{t+m}, a'), with
-    discount = gamma^m (0 if terminated within the m steps) from the buffer. `next_q`: [2, B]. With n = 1
-    (R = r, discount = gamma (1 - terminal)) it is `td.td_target` exactly."""
-    return nstep_reward + nstep_discount * jnp.min(next_q, axis=0)
-
-
 def make_tanh_actor(hidden: tuple[int, ...], act_dim: int, feature_norm: bool = False):
     """HARL's deterministic policy: an MLP (ReLU) with a tanh output, actions in [-1, 1]. -> (init, apply)."""
     net = MLP(hidden=tuple(hidden), out_dim=act_dim, activation="relu", input_norm=feature_norm)
@@ -174,7 +167,7 @@ def update_critic(
     )
     next_actions = jnp.swapaxes(next_actions * nets.action_mask[:, None], 0, 1)
     next_q = critic.apply(learner.critic_target, batch.nstep_global_state, next_actions)
-    target = nstep_td_target(batch.nstep_reward, batch.nstep_discount, next_q)
+    target = td.nstep_td_target(batch.nstep_reward, batch.nstep_discount, next_q)
     loss_fn = lambda p: td.critic_loss(critic.apply(p, batch.global_state, batch.actions), target)  # noqa: E731
     loss, grads = jax.value_and_grad(loss_fn)(learner.critic)
     updates, opt = OPTIMIZER.update(grads, learner.critic_opt, learner.critic)
