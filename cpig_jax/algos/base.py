@@ -58,12 +58,15 @@ class Algorithm(NamedTuple):
     behaviour_metrics: Callable[..., dict[str, jax.Array]] | None = None
 
 
-def bind_steps(nets: Any, name: str, metric_names: tuple[str, ...], **steps: Callable | None) -> Algorithm:
+def bind_steps(
+    nets: Any, name: str, metric_names: tuple[str, ...], rollout_length: int = 0, **steps: Callable | None
+) -> Algorithm:
     """An `Algorithm` of module-level steps `f(nets, ...)`, each bound to `nets` (the learner's networks
     and static settings; CPIG's `CPIGNets`, HATD3's `HATD3Nets`, ...). `steps`: Algorithm's function
-    fields (`init`, `act`, `update`, hooks); None stays None."""
+    fields (`init`, `act`, `update`, `update_rollout`, hooks); None stays None. `rollout_length`: the
+    on-policy learners' env steps per env per rollout (0: off-policy)."""
     bound = {k: None if f is None else functools.partial(f, nets) for k, f in steps.items()}
-    return Algorithm(name=name, metric_names=metric_names, **bound)
+    return Algorithm(name=name, metric_names=metric_names, rollout_length=rollout_length, **bound)
 
 
 def env_sizes(env: Any) -> dict[str, Any]:

@@ -138,9 +138,8 @@ def make_nets(config: Config, env: MultiAgentEnv) -> MAPPONets:
 
 def make_mappo(config: Config, env: MultiAgentEnv) -> Algorithm:
     """MAPPO behind the `Algorithm` interface: this module's steps bound to the networks (`make_nets`)."""
-    algo = bind_steps(make_nets(config, env), "mappo", METRICS, init=init, act=act, update=None,
-                      update_rollout=update_rollout)  # fmt: skip
-    return algo._replace(rollout_length=config.mappo_rollout_length)
+    nets, steps = make_nets(config, env), dict(init=init, act=act, update=None, update_rollout=update_rollout)
+    return bind_steps(nets, "mappo", METRICS, rollout_length=config.mappo_rollout_length, **steps)
 
 
 def policies(nets: MAPPONets, actor: dict, obs: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -279,7 +279,7 @@ class MATNets(NamedTuple):
     config: Config
     net: MultiAgentTransformer
     tx: optax.GradientTransformation  # one Adam over encoder and decoder
-    action_mask: jax.Array  # [n_agents, act_dim], float32
+    action_mask: jax.Array  # [n_agents, act_dim] (float32, as every env gives it)
     n_agents: int
     obs_dim: int
     act_dim: int
@@ -289,21 +289,19 @@ class MATNets(NamedTuple):
 
 def make_nets(config: Config, env: MultiAgentEnv) -> MATNets:
     n_samples = config.n_envs * config.mat_rollout_length
-    sizes = env_sizes(env)
     return MATNets(
         config=config,
         net=MultiAgentTransformer(env.act_dim, config.mat_n_block, config.mat_n_embd, config.mat_n_head),
         tx=adam(config.mat_grad_clip),
         n_samples=n_samples,
-        **{**sizes, "action_mask": sizes["action_mask"].astype(jnp.float32)},
+        **env_sizes(env),
     )
 
 
 def make_mat(config: Config, env: MultiAgentEnv) -> Algorithm:
     """MAT behind the `Algorithm` interface: this module's steps bound to the network (`make_nets`)."""
-    algo = bind_steps(make_nets(config, env), "mat", METRICS, init=init, act=act, update=None,
-                      update_rollout=update_rollout)  # fmt: skip
-    return algo._replace(rollout_length=config.mat_rollout_length)
+    nets, steps = make_nets(config, env), dict(init=init, act=act, update=None, update_rollout=update_rollout)
+    return bind_steps(nets, "mat", METRICS, rollout_length=config.mat_rollout_length, **steps)
 
 
 def init(nets: MATNets, key: jax.Array, hp: HParams) -> MATLearner:
