@@ -192,6 +192,10 @@ def fmt(x: float, digits: int = 2) -> str:
     return "nan" if not np.isfinite(x) else f"{x:.{digits}f}"
 
 
+def plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def pct(x: float) -> str:
     return "n/a" if not np.isfinite(x) else f"{x:+.1%}"
 
@@ -423,7 +427,7 @@ def gap_rows(layout: Layout, found: dict) -> list[str]:
         ours_table[task], paper_table[task] = scores, paper
     if ours_table:
         lines.append(
-            f"| average of the per-task gaps ({len(ours_table)} tasks) | | | {pct(mean_of_gaps(ours_table))} "
+            f"| average of the per-task gaps ({plural(len(ours_table), 'task')}) | | | {pct(mean_of_gaps(ours_table))} "
             f"| | | {pct(mean_of_gaps(paper_table))} |"
         )
     if layout.table == "table1":
@@ -435,7 +439,7 @@ def gap_rows(layout: Layout, found: dict) -> list[str]:
             c, name, b, gap = gap_of_averages(complete)
             pc, pname, pb, pgap = gap_of_averages({t: TABLE1[t] for t in complete})
             lines.append(
-                f"| averages over the {len(complete)} tasks with all four methods | {fmt(c)} "
+                f"| averages over the {plural(len(complete), 'task')} with all four methods | {fmt(c)} "
                 f"| {name} {fmt(b)} | {pct(gap)} | {fmt(pc, 1)} | {pname} {fmt(pb, 1)} | {pct(pgap)} |"
             )
         lines += ["", paper_average_check()]

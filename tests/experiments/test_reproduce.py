@@ -83,7 +83,7 @@ def test_table1_report_rows_sum_scale_ranking_and_gap(tmp_path):
     assert "| hopper_3x1 | -10.00 | hatd3 -20.00 | +50.0% | -4.8 | hasac -16.9 | +71.6% |" in text
     assert "| average of the per-task gaps (2 tasks) | | | +58.3% | | | +78.6% |" in text
     # only navigation has all four methods: averages there, ours and the paper's
-    assert "| averages over the 1 tasks with all four methods | 15.00 | hatd3 9.00 | +66.7% | 19.3 |" in text
+    assert "| averages over the 1 task with all four methods | 15.00 | hatd3 9.00 | +66.7% | 19.3 |" in text
     assert rr.paper_average_check() in text
     assert "![navigation-sparse](table1/navigation-sparse.png)" in text
     assert (tmp_path / "table1" / "navigation-sparse.png").stat().st_size > 0
