@@ -30,6 +30,7 @@ OPT_FLAG = "--xla_backend_optimization_level"
 if OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPT_FLAG}=1".strip()
 
+TOP_MODULES = 15  # rows of the per-module time table printed at the end
 KEEP_VAR = "CPIG_TEST_JAX_CACHE_DIR"
 CACHE_ENV = {
     # Cache every program, however quick to compile: the tiny test configs compile in well under the
@@ -40,6 +41,9 @@ CACHE_ENV = {
 _CACHE_DIR = pytest.StashKey[str]()
 _WORKER_STATS = pytest.StashKey[list]()
 _stats = {"hits": 0, "misses": 0, "compile_s": 0.0}
+_compile_by_module: dict[str, float] = {}  # XLA seconds per test module (its fixtures' included), this process
+_wall_by_module: dict[str, float] = {}  # setup + call + teardown seconds per test module (the controller's)
+_current_module = ["(collection)"]
 _owned_dir: str | None = None
 
 
@@ -53,6 +57,8 @@ def _count_event(event: str, **_: object) -> None:
 def _count_duration(event: str, duration_secs: float, **_: object) -> None:
     if event == "/jax/core/compile/backend_compile_duration":
         _stats["compile_s"] += duration_secs
+        module = _current_module[0]
+        _compile_by_module[module] = _compile_by_module.get(module, 0.0) + duration_secs
 
 
 def _use_cache(cache_dir: str) -> None:
@@ -130,10 +136,21 @@ def pytest_testnodedown(node, error) -> None:
         node.config.stash.setdefault(_WORKER_STATS, []).append(stats)
 
 
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem):
+    _current_module[0] = item.path.relative_to(item.config.rootpath).as_posix()
+    return (yield)
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    module = report.nodeid.split("::")[0]
+    _wall_by_module[module] = _wall_by_module.get(module, 0.0) + report.duration
+
+
 def pytest_sessionfinish(session: pytest.Session) -> None:
     workeroutput = getattr(session.config, "workeroutput", None)
     if workeroutput is not None:
-        workeroutput["jax_cache_stats"] = dict(_stats)
+        workeroutput["jax_cache_stats"] = {**_stats, "by_module": dict(_compile_by_module)}
 
 
 def pytest_terminal_summary(terminalreporter, config: pytest.Config) -> None:
@@ -146,6 +163,16 @@ def pytest_terminal_summary(terminalreporter, config: pytest.Config) -> None:
         f"JAX persistent compilation cache (this process and xdist workers, not subprocesses): "
         f"{hits} hits, {misses} misses; {compile_s:.0f} s compiling in XLA"
     )
+    # Where the suite's time goes, per test module: what to cut first when the suite is too slow.
+    compile_by = dict(_compile_by_module)
+    for s in stats[1:]:
+        for module, seconds in s.get("by_module", {}).items():
+            compile_by[module] = compile_by.get(module, 0.0) + seconds
+    top = sorted(_wall_by_module.items(), key=lambda kv: -kv[1])[:TOP_MODULES]
+    if top and (len(_wall_by_module) > 1 or len(stats) > 1):
+        terminalreporter.write_line("slowest test modules (wall s, of it XLA compiling in-process s):")
+        for module, wall in top:
+            terminalreporter.write_line(f"  {wall:7.1f} {compile_by.get(module, 0.0):7.1f}  {module}")
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
