@@ -145,31 +145,41 @@ def locomotion_success(env, state, reward):
     return env.progress(state) > env.forward_distance
 
 
-def rollout(env, policy: Callable | None, key: jax.Array, n_episodes: int, success: Callable):
-    """Per episode: (team return, whether the success term was earned). policy None: uniform random."""
-    mask = jnp.asarray(env.action_mask)
+def rollout(env_variants: list, policy: Callable | None, key: jax.Array, n_episodes: int, success: Callable):
+    """Per variant and episode: (team return, whether the success term was earned, steps with it), each
+    [n_variants, n_episodes]. policy None: uniform random.
+
+    The variants differ only in their sparse reward's options, not in their dynamics, and the policies do not
+    read those options, so every variant sees the same episodes: one rollout steps the first variant and
+    scores each step with every variant's reward (the same numbers as one rollout per variant, for a
+    twentieth of the work)."""
+    first = env_variants[0]
+    mask = jnp.asarray(first.action_mask)
 
     def episode(key):
         reset_key, key = jax.random.split(key)
-        state = env.reset_state(reset_key)
+        state = first.reset_state(reset_key)
 
         def step(carry, step_key):
             state, alive = carry
-            if policy is None:
-                actions = env.random_actions(step_key)
-            else:
-                actions = policy(env, state, step_key)
-            next_state, reward, terminal = env.step_state(state, jnp.clip(actions, -1.0, 1.0) * mask)
-            earned = alive * success(env, next_state, reward).astype(jnp.float32)
-            out = (alive * reward, earned)
+            actions = first.random_actions(step_key) if policy is None else policy(first, state, step_key)
+            actions = jnp.clip(actions, -1.0, 1.0) * mask
+            next_state, _, terminal = first.step_state(state, actions)
+            rewards, earned = [], []
+            for env in env_variants:
+                _, reward, _ = env.step_state(state, actions)
+                rewards.append(alive * reward)
+                earned.append(alive * success(env, next_state, reward).astype(jnp.float32))
+            out = (jnp.stack(rewards), jnp.stack(earned))
             return (next_state, alive * (1.0 - jnp.asarray(terminal, jnp.float32))), out
 
         _, (rewards, earned) = jax.lax.scan(
-            step, (state, jnp.ones(())), jax.random.split(key, env.episode_length)
+            step, (state, jnp.ones(())), jax.random.split(key, first.episode_length)
         )
-        return jnp.sum(rewards), jnp.max(earned) > 0, jnp.sum(earned)
+        return jnp.sum(rewards, 0), jnp.max(earned, 0) > 0, jnp.sum(earned, 0)
 
-    ret, any_success, success_steps = jax.jit(jax.vmap(episode))(jax.random.split(key, n_episodes))
+    out = jax.jit(jax.vmap(episode, out_axes=1))(jax.random.split(key, n_episodes))
+    ret, any_success, success_steps = out
     return np.asarray(ret, np.float64), np.asarray(any_success), np.asarray(success_steps, np.float64)
 
 
@@ -186,28 +196,29 @@ class Row:
 
 
 def measure(task: Task) -> list[Row]:
+    env_variants = [envs.make(task.env, reward="sparse", **options) for options in task.variants]
+    key = jax.random.PRNGKey(SEED)
+    oracle_key, random_key = jax.random.split(key)
+    oracle_ret = oracle_steps = None
+    if task.oracle is not None:
+        oracle_ret, _, oracle_steps = rollout(
+            env_variants, task.oracle, oracle_key, task.oracle_episodes, task.success
+        )
+    random_ret, random_success, _ = rollout(
+        env_variants, None, random_key, task.random_episodes, task.success
+    )
     rows = []
-    for options in task.variants:
-        env = envs.make(task.env, reward="sparse", **options)
-        factor = returns.return_factor(task.env, env.n_agents, "agent_sum")
-        paper_factor = returns.return_factor(task.env, env.n_agents, "paper")
-        key = jax.random.PRNGKey(SEED)
-        oracle_key, random_key = jax.random.split(key)
-        oracle_ret = oracle_steps = None
-        if task.oracle is not None:
-            ret, _, steps = rollout(env, task.oracle, oracle_key, task.oracle_episodes, task.success)
-            oracle_ret, oracle_steps = float(ret.mean()), float(steps.mean())
-        ret, any_success, _ = rollout(env, None, random_key, task.random_episodes, task.success)
+    for i, (options, env) in enumerate(zip(task.variants, env_variants, strict=True)):
         rows.append(
             Row(
                 task.env,
                 options,
-                factor,
-                paper_factor,
-                oracle_ret,
-                oracle_steps,
-                float(ret.mean()),
-                float(any_success.mean()),
+                returns.return_factor(task.env, env.n_agents, "agent_sum"),
+                returns.return_factor(task.env, env.n_agents, "paper"),
+                None if oracle_ret is None else float(oracle_ret[i].mean()),
+                None if oracle_steps is None else float(oracle_steps[i].mean()),
+                float(random_ret[i].mean()),
+                float(random_success[i].mean()),
             )
         )
     return rows

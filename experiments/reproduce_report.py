@@ -427,7 +427,8 @@ def gap_rows(layout: Layout, found: dict) -> list[str]:
         ours_table[task], paper_table[task] = scores, paper
     if ours_table:
         lines.append(
-            f"| average of the per-task gaps ({plural(len(ours_table), 'task')}) | | | {pct(mean_of_gaps(ours_table))} "
+            f"| average of the per-task gaps ({plural(len(ours_table), 'task')}) | | | "
+            f"{pct(mean_of_gaps(ours_table))} "
             f"| | | {pct(mean_of_gaps(paper_table))} |"
         )
     if layout.table == "table1":

@@ -16,7 +16,8 @@ MPE = ("navigation", "reference")
 
 @pytest.fixture(scope="module")
 def measured():
-    """The MPE tasks' rows and tables as the script makes them (full episode counts: about 70 s each)."""
+    """The MPE tasks' rows and tables as the script makes them (full episode counts; every variant scored
+    on one rollout: about 10 s each)."""
     tasks = cs.tasks()
     rows = {name: cs.measure(tasks[name]) for name in MPE}
     return rows, {name: "\n".join(cs.table(tasks[name], rows[name])) for name in MPE}
