@@ -16,6 +16,7 @@ Timing everywhere: compilation and a warm-up call excluded, `block_until_ready`,
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
 import faulthandler
@@ -982,12 +983,17 @@ def check_time(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
 # census-update, census-chunk: ops in compiled HLO, a device-free proxy of kernel launches
 # ---------------------------------------------------------------------------------------------------------
 
+# An instruction's line: `%name = TYPE op(operands), attributes`. TYPE may be a tuple whose long forms carry
+# `/*index=5*/` comments, so the op is found by its `op(` after the `=` (lazily), not by excluding `=`.
 PATTERNS = {
-    "fusion": r"= [^=]*\bfusion\(",
-    "dot": r"= [^=]*\b(dot|convolution)\(",
-    "custom-call": r"= [^=]*\bcustom-call\(",
-    "while": r"= [^=]*\bwhile\(",
-    "gather": r"= [^=]*\bgather\(",
+    name: rf"^\s*(?:ROOT )?%[^\s=]+ = .*?\b{op}\("
+    for name, op in (
+        ("fusion", "fusion"),
+        ("dot", "(?:dot|convolution)"),
+        ("custom-call", "custom-call"),
+        ("while", "while"),
+        ("gather", "gather"),
+    )
 }
 
 
@@ -996,7 +1002,7 @@ def count_ops(hlo_text: str) -> dict[str, int]:
     since `fusion(` call sites are what launch)."""
     lines = [ln for ln in hlo_text.splitlines() if not ln.lstrip().startswith("%fused") or "fusion(" in ln]
     text = "\n".join(lines)
-    counts = {name: len(re.findall(pattern, text)) for name, pattern in PATTERNS.items()}
+    counts = {name: len(re.findall(pattern, text, re.MULTILINE)) for name, pattern in PATTERNS.items()}
     counts["instructions"] = sum(1 for ln in hlo_text.splitlines() if " = " in ln)
     return counts
 
@@ -1037,6 +1043,38 @@ def cost_columns(compiled) -> dict[str, float]:
     }
 
 
+THREEFRY_LOWERINGS = ("gpu", "cpu")
+
+
+@contextlib.contextmanager
+def threefry_lowering(which: str):
+    """Within the block, lower `jax.random`'s threefry hash on this backend as the GPU does (`gpu`, the
+    censuses' default) or as JAX's CPU backend does (`cpu`); the CPU rule is back afterwards.
+
+    JAX lowers threefry2x32 for CPU as a rolled `while` loop over its five rounds (to compile faster), but
+    for CUDA and ROCm as the unrolled rounds, which XLA fuses with their neighbours. Counted on the CPU
+    lowering, every random draw and key split of an update is a loop with three body fusions, a condition
+    and its set-up fusions, kernels no GPU launches (a CPIG update: 437 fusions on the CPU lowering, 318 on
+    the GPU's). The censuses stand in for the GPU's kernel count, so they lower threefry as the GPU does;
+    the random numbers are the same. JAX has no public switch for this: the registration uses JAX's
+    internal lowering rules, and a JAX without them is refused by name."""
+    if which == "cpu":
+        yield
+        return
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as threefry
+
+        gpu_rule, cpu_rule = threefry._threefry2x32_lowering_rule, threefry._threefry2x32_cpu_lowering_rule
+    except (ImportError, AttributeError) as err:  # moved in this JAX version
+        raise SystemExit(f"--threefry-lowering gpu: this JAX lacks threefry's lowering rules: {err}") from err
+    mlir.register_lowering(threefry.threefry2x32_p, gpu_rule, platform="cpu")
+    try:
+        yield
+    finally:
+        mlir.register_lowering(threefry.threefry2x32_p, cpu_rule, platform="cpu")
+
+
 def off_policy_only(command: str, algos: list[str]) -> None:
     """Refuse on-policy algorithms before anything compiles: the censuses count one replay-batch update."""
     on_policy = [a for a in algos if registry.get(a).on_policy]
@@ -1061,7 +1099,8 @@ def run_census_update(args: argparse.Namespace) -> list[dict]:
     rows, lines = [], []
     for env_name in args.envs:
         for algo_name in args.algos:
-            compiled = compiled_update(env_name, algo_name, args.seeds)
+            with threefry_lowering(args.threefry_lowering):
+                compiled = compiled_update(env_name, algo_name, args.seeds)
             counts = {**count_ops(compiled.as_text()), **cost_columns(compiled)}
             rows.append({"env": env_name, "algo": algo_name, "seeds": args.seeds, **counts})
             print(f"[census] {env_name} {algo_name}: {counts}", file=sys.stderr, flush=True)
@@ -1070,7 +1109,8 @@ def run_census_update(args: argparse.Namespace) -> list[dict]:
                 lines.append("|---|---|---:|" + "---:|" * len(counts))
             values = " | ".join(str(v) for v in counts.values())
             lines.append(f"| {env_name} | {algo_name} | {args.seeds} | {values} |")
-    report(args, f"backend: {jax.default_backend()}\n\n" + "\n".join(lines))
+    backend = f"backend: {jax.default_backend()}, threefry lowered as on {args.threefry_lowering}"
+    report(args, backend + "\n\n" + "\n".join(lines))
     return rows
 
 
@@ -1164,7 +1204,8 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     ]
     for env_name in args.envs:
         for algo_name in args.algos:
-            counts, n = chunk_census(env_name, algo_name, args.seeds)
+            with threefry_lowering(args.threefry_lowering):
+                counts, n = chunk_census(env_name, algo_name, args.seeds)
             update = counts["update"]
             outside = {k: counts["iteration"][k] - update[k] for k in update}
             per_iteration = {k: outside[k] + n * update[k] for k in update}
@@ -1174,7 +1215,8 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
                 row = f"| {env_name} | {algo_name} | {part} | {c['fusion']} | {c['dot']} | {c['custom-call']}"
                 lines.append(f"{row} | {c['while']} | {c['gather']} |")
                 print(lines[-1], file=sys.stderr, flush=True)
-    report(args, f"backend: {jax.default_backend()}, {args.seeds} seeds vmapped\n\n" + "\n".join(lines))
+    backend = f"backend: {jax.default_backend()}, threefry lowered as on {args.threefry_lowering}"
+    report(args, f"{backend}, {args.seeds} seeds vmapped\n\n" + "\n".join(lines))
     return rows
 
 
@@ -1259,11 +1301,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--envs", default="navigation")
     p.add_argument("--algos", default="cpig,hatd3")
     p.add_argument("--seeds", type=int, default=5)
+    p.add_argument(
+        "--threefry-lowering",
+        choices=THREEFRY_LOWERINGS,
+        default="gpu",
+        help="lower jax.random's threefry as the GPU does (unrolled, default) or as JAX's CPU backend does "
+        "(a rolled loop per draw)",
+    )
 
     p = sub("census-update", run_census_update)
     p.add_argument("--envs", default="navigation,halfcheetah_2x3")
     p.add_argument("--algos", default="cpig,hatd3")
     p.add_argument("--seeds", type=int, default=1)
+    p.add_argument(
+        "--threefry-lowering",
+        choices=THREEFRY_LOWERINGS,
+        default="gpu",
+        help="lower jax.random's threefry as the GPU does (unrolled, default) or as JAX's CPU backend does "
+        "(a rolled loop per draw)",
+    )
     return parser
 
 

@@ -85,3 +85,45 @@ def test_censuses_refuse_on_policy_algorithms_before_compiling():
     for sub in ("census-update", "census-chunk"):
         with pytest.raises(SystemExit, match=r"--algos mappo,mat: on-policy .*allowed: cpig, "):
             bench.main([sub, "--envs", "navigation", "--algos", "hatd3,mappo,mat", "--seeds", "1"])
+
+
+def test_censuses_lower_threefry_as_the_gpu_does_same_numbers_and_restore_the_cpu_rule():
+    """JAX's CPU lowering of threefry is a rolled loop per draw; the censuses count the GPU's unrolled form,
+    which draws the same numbers; outside the block the CPU rule is back."""
+    import jax
+    import numpy as np
+
+    from experiments import bench
+
+    key = jax.random.key(3)
+
+    def draw(k):  # a split and two draws: three threefry calls
+        a, b = jax.random.split(k)
+        return jax.random.normal(a, (4, 3)), jax.random.uniform(b, (5,))
+
+    def lowered(fn):  # StableHLO: XLA may unroll a small program's loops itself when it compiles
+        return jax.jit(fn).lower(key)
+
+    with bench.threefry_lowering("gpu"):
+        gpu = lowered(lambda k: draw(k))
+    cpu = lowered(lambda k: draw(k))
+    with bench.threefry_lowering("cpu"):
+        cpu_again = lowered(lambda k: draw(k))
+    assert gpu.as_text().count("stablehlo.while") == 0
+    assert cpu.as_text().count("stablehlo.while") == cpu_again.as_text().count("stablehlo.while") == 3
+    for ours, theirs in zip(gpu.compile()(key), cpu.compile()(key), strict=True):
+        np.testing.assert_array_equal(ours, theirs)
+
+
+def test_count_ops_finds_ops_whose_result_type_is_a_long_tuple():
+    """A loop's tuple type with more than five elements prints `/*index=5*/` comments (with `=`)."""
+    from experiments import bench
+
+    hlo = """ENTRY %main.1 (p: f32[2]) -> f32[2] {
+  %fusion.1 = f32[2]{0} fusion(%p), kind=kLoop, calls=%fused_computation
+  %while.7 = (s32[], f32[2]{0}, f32[2]{0}, f32[2]{0}, f32[2]{0}, /*index=5*/f32[2]{0}) while(%t), body=%b
+  %dot.2 = f32[2,2]{1,0} dot(%a, %b), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+  ROOT %fusion.2 = (f32[2]{0}, f32[2]{0}) fusion(%dot.2, %while.7), kind=kLoop, calls=%fused_computation.1
+}"""
+    counts = bench.count_ops(hlo)
+    assert (counts["fusion"], counts["while"], counts["dot"], counts["gather"]) == (2, 1, 1, 0)
