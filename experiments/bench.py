@@ -1297,29 +1297,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--smoke", action="store_true", help="tiny sizes (used by the tests)")
 
-    p = sub("census-chunk", run_census_chunk)
-    p.add_argument("--envs", default="navigation")
-    p.add_argument("--algos", default="cpig,hatd3")
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument(
-        "--threefry-lowering",
-        choices=THREEFRY_LOWERINGS,
-        default="gpu",
-        help="lower jax.random's threefry as the GPU does (unrolled, default) or as JAX's CPU backend does "
-        "(a rolled loop per draw)",
+    censuses = (
+        ("census-chunk", run_census_chunk, "navigation", 5),
+        ("census-update", run_census_update, "navigation,halfcheetah_2x3", 1),
     )
-
-    p = sub("census-update", run_census_update)
-    p.add_argument("--envs", default="navigation,halfcheetah_2x3")
-    p.add_argument("--algos", default="cpig,hatd3")
-    p.add_argument("--seeds", type=int, default=1)
-    p.add_argument(
-        "--threefry-lowering",
-        choices=THREEFRY_LOWERINGS,
-        default="gpu",
-        help="lower jax.random's threefry as the GPU does (unrolled, default) or as JAX's CPU backend does "
-        "(a rolled loop per draw)",
-    )
+    for name, run, default_envs, default_seeds in censuses:
+        p = sub(name, run)
+        p.add_argument("--envs", default=default_envs)
+        p.add_argument("--algos", default="cpig,hatd3")
+        p.add_argument("--seeds", type=int, default=default_seeds)
+        p.add_argument(
+            "--threefry-lowering",
+            choices=THREEFRY_LOWERINGS,
+            default="gpu",
+            help="lower jax.random's threefry as the GPU does (unrolled, default) or as JAX's CPU backend "
+            "does (a rolled loop per draw)",
+        )
     return parser
 
 
