@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 
 import jax
@@ -25,10 +27,29 @@ import pytest
 # the 2-core CI-class machine: tests/core/test_trainer.py 176 s -> 64 s (157 s -> 46 s of XLA compiling),
 # CPIG's learning test 150 s -> 113 s. Level 0 compiles faster still but runs the learning tests 3.5x slower
 # (525 s). Only code generation changes; the numbers stay within float32 rounding (the golden-metrics test
-# passes). An XLA_FLAGS that already names the level wins.
+# passes). An XLA_FLAGS that already names the level (or the emitter flag below) wins.
 OPT_FLAG = "--xla_backend_optimization_level"
-if OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPT_FLAG}=1".strip()
+# XLA's older CPU code generators (elemental IR emitters) instead of its MLIR fusion emitters: measured
+# 2026-12-22 on the 2-core machine, jax 0.10.2, each alone: tests/core/test_trainer.py 47 s -> 36 s (33 s ->
+# 23 s of XLA compiling), CPIG's learning test + the golden-metrics runs 162 s -> 129 s, two MJX-vs-C
+# dynamics tests 82 s -> 63 s; the golden metrics stay within their tolerance. XLA aborts the process on a
+# flag it does not know, so a jaxlib without this one (a later version) is probed first and then skipped.
+EMITTER_FLAG = "--xla_cpu_use_fusion_emitters"
+
+
+def _xla_accepts(flag: str) -> bool:
+    """Whether this jaxlib's XLA starts with `flag` in XLA_FLAGS (it aborts on unknown flags)."""
+    env = {**os.environ, "XLA_FLAGS": flag, "JAX_PLATFORMS": "cpu"}
+    probe = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"
+    return subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True).returncode == 0
+
+
+_flags = os.environ.get("XLA_FLAGS", "")
+if OPT_FLAG not in _flags:
+    _flags = f"{_flags} {OPT_FLAG}=1"
+if EMITTER_FLAG not in _flags and _xla_accepts(f"{EMITTER_FLAG}=false"):
+    _flags = f"{_flags} {EMITTER_FLAG}=false"  # xdist workers inherit it: only the controller probes
+os.environ["XLA_FLAGS"] = _flags.strip()
 
 TOP_MODULES = 15  # rows of the per-module time table printed at the end
 KEEP_VAR = "CPIG_TEST_JAX_CACHE_DIR"
