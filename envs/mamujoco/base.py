@@ -93,7 +93,10 @@ class MJXEnv(MultiAgentEnv):
         self.mj_model = mj_model
         self.model = mjx.put_model(mj_model)
         # A fresh mjx.Data (zeros, qpos0) that resets start from; put_data of MjData matches C defaults.
-        self._template = mjx.put_data(mj_model, mujoco.MjData(mj_model))
+        # Kept as host (numpy) arrays: put_data's arrays are committed to a device, and a jitted step called
+        # on a state made outside jit from them (`initial_data` + replace) then saw committed arguments where
+        # its first call saw the uncommitted ones jit returns, and compiled the whole MJX step again.
+        self._template = jax.tree.map(np.asarray, mjx.put_data(mj_model, mujoco.MjData(mj_model)))
         self.frame_skip = frame_skip
         self.dt = frame_skip * float(mj_model.opt.timestep)
         self.partition = tuple(tuple(part) for part in partition)
