@@ -231,13 +231,13 @@ def test_trainer_chunk_updates_mat_and_acts_inside_the_box():
 # ---------------------------------------------------------------- learning on dense Navigation
 
 # MAT's MPE settings (lr 7e-4, 10 epochs, 1 minibatch, clip 0.05, n_block 1, 1 head, 25-step rollouts) with
-# n_embd 32 instead of 64 (half the CPU time of the PPO update, which dominates) and MAPPO's learning-test
-# loop (32 envs, 400k steps = 500 rollouts x 10 epochs). Measured (seed 0, CPU, 2-core machine shared with
-# 5 other jobs, 2026-12-15): final -20.00 vs random -24.41, 206 s CPU / 761 s wall; with n_embd 64: -19.58;
-# 16 envs x 200k steps: -20.78 (clip 0.05), -21.84 (MAPPO's clip 0.2).
+# n_embd 32 instead of 64 (half the CPU time of the PPO update, which dominates), 16 envs and 200k steps
+# (500 rollouts x 10 epochs). Measured (CPU, 2-core machine, 2026-12-22, nothing else running): final
+# -20.50 / -19.78 / -20.29 for seeds 0 / 1 / 2 against random -24.41 (margins 3.9 / 4.6 / 4.1), 43-47 s each;
+# 32 envs x 400k steps (MAPPO's learning-test loop) gave -20.00 for seed 0 in three times the time.
 LEARN = dict(
-    env="navigation", algo="mat", n_envs=32, mat_rollout_length=25, eval_every=20_000, eval_episodes=64,
-    total_steps=400_000, mat_n_embd=32,
+    env="navigation", algo="mat", n_envs=16, mat_rollout_length=25, eval_every=10_000, eval_episodes=64,
+    total_steps=200_000, mat_n_embd=32,
 )  # fmt: skip
 
 
