@@ -39,6 +39,12 @@ def critic_input(state: jax.Array, joint_action: jax.Array) -> jax.Array:
     return jnp.concatenate([state, jnp.broadcast_to(flat, lead + flat.shape[-1:])], axis=-1)
 
 
-def make_twin_critic(hidden: tuple[int, ...], feature_norm: bool = False) -> TwinCritic:
-    """CPIG's twin critics (Mish); `feature_norm` puts a LayerNorm over the state + joint-action input."""
-    return TwinCritic(MLP(hidden=tuple(hidden), out_dim=1, activation="mish", input_norm=feature_norm))
+def make_twin_critic(
+    hidden: tuple[int, ...], feature_norm: bool = False, layer_norm: bool = False
+) -> TwinCritic:
+    """CPIG's twin critics (Mish); `feature_norm` puts a LayerNorm over the state + joint-action input,
+    `layer_norm` one after every hidden layer (`MLP.hidden_norm`)."""
+    net = MLP(
+        hidden=tuple(hidden), out_dim=1, activation="mish", input_norm=feature_norm, hidden_norm=layer_norm
+    )
+    return TwinCritic(net)

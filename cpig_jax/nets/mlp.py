@@ -104,12 +104,16 @@ def orthogonal(scale: float = 1.0, column_axis: int = -1) -> Callable[..., jax.A
 
 class MLP(nn.Module):
     """Dense layers of widths `hidden` with `activation` between them, then a linear `out_dim` layer;
-    `input_norm` puts a LayerNorm over the input first (`normalize_features`)."""
+    `input_norm` puts a LayerNorm over the input first (`normalize_features`); `hidden_norm` a LayerNorm
+    after every hidden Dense, before its activation (the critic normalisation of high update-rate
+    off-policy RL, e.g. RLPD, Ball et al. 2023: every hidden feature vector has unit scale, so Q can grow
+    only through the last layer's weights). Both off: the parameter tree has Dense layers only."""
 
     hidden: tuple[int, ...]
     out_dim: int
     activation: str = "mish"
     input_norm: bool = False
+    hidden_norm: bool = False
 
     def __post_init__(self) -> None:
         # Validate at construction so a typo fails before anything is traced.
@@ -123,5 +127,6 @@ class MLP(nn.Module):
         act = get_activation(self.activation)
         x = normalize_features(x, self.input_norm)
         for width in self.hidden:
-            x = act(nn.Dense(width)(x))
+            x = nn.Dense(width)(x)
+            x = act(nn.LayerNorm()(x) if self.hidden_norm else x)
         return nn.Dense(self.out_dim)(x)

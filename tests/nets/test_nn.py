@@ -58,3 +58,41 @@ def test_apply_first_is_the_first_critic_with_its_action_gradient():
     g_first = jax.grad(lambda a: jnp.sum(critic.apply_first(params, state, a)))(actions)
     g_both = jax.grad(lambda a: jnp.sum(critic.apply(params, state, a)[0]))(actions)
     np.testing.assert_allclose(g_first, g_both, rtol=1e-5, atol=1e-6)
+
+
+def test_critic_layer_norm_normalises_every_hidden_layer_and_bounds_q_by_the_last_layer():
+    """`layer_norm`: LayerNorm after each hidden Dense, by hand from the parameters; off, the tree has no
+    LayerNorm. What it exists for: Q of inputs scaled by 1e3 stays within the last layer's bound
+    |w|_1 max|mish(z)| + |b| of unit-scale features (z within sqrt(width) of 0), where the plain critic's
+    grows with the input."""
+    state = jax.random.normal(jax.random.key(0), (9, 5))
+    actions = jax.random.uniform(jax.random.key(1), (9, 3, 2), minval=-1.0, maxval=1.0)
+    plain, normed = make_twin_critic((16, 8)), make_twin_critic((16, 8), layer_norm=True)
+    p_plain = plain.init(jax.random.key(2), state, actions)["params"]
+    p_norm = normed.init(jax.random.key(2), state, actions)["params"]
+    assert sorted(p_plain) == ["Dense_0", "Dense_1", "Dense_2"]
+    assert sorted(p_norm) == ["Dense_0", "Dense_1", "Dense_2", "LayerNorm_0", "LayerNorm_1"]
+
+    def by_hand(p, critic_index, x):
+        for i in range(2):
+            dense, ln = p[f"Dense_{i}"], p[f"LayerNorm_{i}"]
+            z = x @ dense["kernel"][critic_index] + dense["bias"][critic_index]
+            z = (z - z.mean(-1, keepdims=True)) / np.sqrt(z.var(-1, keepdims=True) + 1e-6)
+            x = np.asarray(mish(z * ln["scale"][critic_index] + ln["bias"][critic_index]))
+        last = p["Dense_2"]
+        return (x @ last["kernel"][critic_index] + last["bias"][critic_index])[..., 0]
+
+    x = np.concatenate([np.asarray(state), np.asarray(actions).reshape(9, -1)], axis=-1)
+    q = np.asarray(normed.apply({"params": p_norm}, state, actions))
+    for c in range(2):
+        want = by_hand(jax.tree.map(np.asarray, p_norm), c, x)
+        np.testing.assert_allclose(q[c], want, rtol=1e-4, atol=1e-5)
+
+    big = (1e3 * state, 1e3 * actions)
+    q_norm = np.abs(np.asarray(normed.apply({"params": p_norm}, *big)))
+    last = p_norm["Dense_2"]
+    feature_bound = float(mish(np.sqrt(8.0)))  # |z| <= sqrt(width) for a normalised 8-vector
+    bound = np.sum(np.abs(last["kernel"]), axis=(1, 2)) * feature_bound + np.abs(last["bias"][:, 0])
+    assert np.all(q_norm <= bound[:, None] + 1e-5)
+    q_plain = np.abs(np.asarray(plain.apply({"params": p_plain}, *big)))
+    assert q_plain.max() > 100 * q_norm.max()

@@ -123,7 +123,8 @@ def make_nets(
     return CPIGNets(
         config=config,
         policy=policy,
-        critic=critic or make_twin_critic(config.critic_hidden, config.feature_norm),
+        critic=critic
+        or make_twin_critic(config.critic_hidden, config.feature_norm, config.critic_layer_norm),
         encoder=intention.HistoryEncoder(code_dim=config.code_dim, hidden=config.encoder_hidden),
         decoder=intention.StateDecoder(state_dim=env.state_dim, hidden=tuple(config.decoder_hidden)),
         tx=adam(config.grad_clip),
@@ -477,6 +478,12 @@ SETTINGS = (
     _S("actor_hidden", 256, int, "F_theta width (3-layer MLP, Mish)", positive_int),
     _S("actor_layers", 3, int, "F_theta depth", positive_int),
     _S("critic_hidden", (256, 256, 256), tuple[int, ...], "twin critic MLP widths (Mish)", widths),
+    _S(
+        "critic_layer_norm",
+        False,
+        bool,
+        "LayerNorm after every hidden critic layer (choice; off: the paper's)",
+    ),
     _S("code_dim", 128, int, "m, intention code size", positive_int),
     _S("n_codes", 5, int, "K, codebook size", positive_int),
     _S("encoder_hidden", 128, int, "history encoder width", positive_int),
