@@ -650,11 +650,14 @@ def finish(plan: Plan, rows: list[dict[str, Any]]) -> None:
     for entry in summary["points"]:
         point = outputs.point_label(spec.sweep_keys, tuple(entry[k] for k in spec.sweep_keys))
         label = ", ".join(filter(None, [point, _count(len(entry["seeds"]), "seed")]))
-        print(
-            f"eval return at step {entry['final_step']} ({label}): "
-            f"{entry['final_eval_return_mean']} +- {entry['final_eval_return_std']}"
-        )
+        mean, std = (_return_text(entry[f"final_eval_return_{k}"]) for k in ("mean", "std"))
+        print(f"eval return at step {entry['final_step']} ({label}): {mean} +- {std}")
     print(f"outputs in {plan.out}", flush=True)
+
+
+def _return_text(x: float | None) -> str:
+    """A summary's return for the final line: 3 decimals; None (a non-finite value in summary.json) as nan."""
+    return "nan" if x is None else f"{x:.3f}"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,7 +22,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpig_jax.cli.run import StopSignals, build_parser, first_non_finite, main, plan_fresh, prepare
+from cpig_jax.cli.run import (
+    StopSignals,
+    _return_text,
+    build_parser,
+    first_non_finite,
+    main,
+    plan_fresh,
+    prepare,
+)
 from cpig_jax.core.config import ConfigError
 from cpig_jax.runs import checkpoint, outputs, progress
 from cpig_jax.runs import spec as run_spec
@@ -559,3 +567,8 @@ def test_metrics_csv_cells_keep_float32_values_exactly_in_fewer_digits(tmp_path)
     column = header.index("eval_return")
     cells = [line.split(",")[column] for line in path.read_text().splitlines()[1:-1]]
     assert sum(map(len, cells)) < 0.7 * sum(len(repr(float(v))) for v in values[:-1])
+
+
+def test_final_line_rounds_returns_and_names_a_non_finite_one():
+    assert _return_text(-19.3338335) == "-19.334" and _return_text(0.4405114999999995) == "0.441"
+    assert _return_text(None) == "nan"  # summary.json's null for a diverged run
