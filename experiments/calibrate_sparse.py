@@ -150,9 +150,11 @@ def rollout(env_variants: list, policy: Callable | None, key: jax.Array, n_episo
     [n_variants, n_episodes]. policy None: uniform random.
 
     The variants differ only in their sparse reward's options, not in their dynamics, and the policies do not
-    read those options, so every variant sees the same episodes: one rollout steps the first variant and
-    scores each step with every variant's reward (the same numbers as one rollout per variant, for a
-    twentieth of the work)."""
+    read those options, so every variant sees the same episodes: one rollout follows the first variant's
+    next states and terminals and scores each step with every variant's reward (each variant's
+    `step_state` gives its reward; there is no reward-only hook across env families). The same numbers as
+    one rollout per variant, from one compiled program and one policy call per step instead of one each
+    per variant."""
     first = env_variants[0]
     mask = jnp.asarray(first.action_mask)
 
@@ -164,10 +166,10 @@ def rollout(env_variants: list, policy: Callable | None, key: jax.Array, n_episo
             state, alive = carry
             actions = first.random_actions(step_key) if policy is None else policy(first, state, step_key)
             actions = jnp.clip(actions, -1.0, 1.0) * mask
-            next_state, _, terminal = first.step_state(state, actions)
+            stepped = [env.step_state(state, actions) for env in env_variants]
+            next_state, _, terminal = stepped[0]
             rewards, earned = [], []
-            for env in env_variants:
-                _, reward, _ = env.step_state(state, actions)
+            for env, (_, reward, _) in zip(env_variants, stepped, strict=True):
                 rewards.append(alive * reward)
                 earned.append(alive * success(env, next_state, reward).astype(jnp.float32))
             out = (jnp.stack(rewards), jnp.stack(earned))
