@@ -9,6 +9,7 @@ auto-reset that keeps the pre-reset observation for bootstrapping.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -131,8 +132,20 @@ class MultiAgentEnv:
         )
         return jnp.concatenate([gathered, ids], axis=-1)
 
+    # `reset` and `step` call the physics hooks through these jitted copies, one per env object: every
+    # program that steps the env (training, evaluation, warm-up and learning chunks, playback) then shares
+    # one trace of each at a given shape (vmap traces a jitted function at its unbatched shapes). Tracing an
+    # MJX step takes seconds; XLA inlines the call, so the compiled programs are the same.
+    @functools.cached_property
+    def jit_reset_state(self):
+        return jax.jit(self.reset_state)
+
+    @functools.cached_property
+    def jit_step_state(self):
+        return jax.jit(self.step_state)
+
     def reset(self, key: jax.Array) -> tuple[Any, TimeStep]:
-        state = self.reset_state(key)
+        state = self.jit_reset_state(key)
         obs, gstate = self.observe(state), self.global_state(state).astype(jnp.float32)
         false = jnp.zeros((), bool)
         timestep = TimeStep(
@@ -147,14 +160,14 @@ class MultiAgentEnv:
                 f"{self.name}: actions must have shape {(self.n_agents, self.act_dim)}, got {actions.shape}"
             )
         actions = jnp.clip(actions, -1.0, 1.0) * jnp.asarray(self.action_mask)
-        next_state, reward, terminal = self.step_state(state, actions)
+        next_state, reward, terminal = self.jit_step_state(state, actions)
         terminal = jnp.asarray(terminal, bool)
         truncated = jnp.logical_and(next_state.step >= self.episode_length, jnp.logical_not(terminal))
         final_obs = self.observe(next_state)
         final_gstate = self.global_state(next_state).astype(jnp.float32)
         info = self.info(next_state)
         done = jnp.logical_or(terminal, truncated)
-        reset_state = self.reset_state(key)
+        reset_state = self.jit_reset_state(key)
         out_state = tree_where(done, reset_state, next_state)
         obs = jnp.where(done, self.observe(reset_state), final_obs)
         gstate = jnp.where(done, self.global_state(reset_state).astype(jnp.float32), final_gstate)

@@ -201,7 +201,7 @@ def make_player(config: Config, env: MultiAgentEnv, algo: Algorithm, n: int):
         carry = (env_state, ro.obs_history, ro.global_state, jnp.ones((n,)), last)
         (_, _, _, _, last), out = jax.lax.scan(step, carry, jax.random.split(key, env.episode_length))
         last_state, last_actions, final_codes = last
-        final = jax.vmap(lambda s, a: snapshot(env.step_state(s, a)[0]))(last_state, last_actions)
+        final = jax.vmap(lambda s, a: snapshot(env.jit_step_state(s, a)[0]))(last_state, last_actions)
         out = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out)  # [n, T, ...]
         return {**out, "final": final, "final_codes": final_codes}
 

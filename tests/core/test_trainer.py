@@ -106,29 +106,39 @@ def test_push_history_restarts_on_new_episode():
 
 
 def test_a_training_chunk_compiles_once_per_program():
-    """Brax's re-trace check with chex: the env's step is traced a fixed number of times by the first warm-up
-    and learning chunks (its call sites in the training step and the evaluation), and never again, for
-    later chunks, other seeds or another sweep point of the same program. A retrace (a dtype or structure
-    that drifts between chunks, a Python value baked in) would recompile every chunk."""
+    """Brax's re-trace check with chex: the first warm-up and learning chunks trace the env a fixed number of
+    times, and later chunks, other seeds or another sweep point of the same program never again. A retrace
+    (a dtype or structure that drifts between chunks, a Python value baked in) would recompile every chunk.
+    The env calls its physics hooks through jitted copies (`MultiAgentEnv.jit_step_state`), so every call
+    site in both programs shares one trace of each; its observation hook is traced at each call site."""
     import chex
 
     class CountedToy(ToyEnv):
         pass
 
-    traces = {"n": 0}
+    traces = {"step_state": 0, "reset_state": 0, "agent_obs": 0}
 
-    def counting_step(self, state, actions):
-        traces["n"] += 1
-        return ToyEnv.step_state(self, state, actions)
+    def counted(name):
+        def hook(self, *args):
+            traces[name] += 1
+            return getattr(ToyEnv, name)(self, *args)
 
-    # 4 = 2 call sites (training step, evaluation step) x 2 programs (warm-up, learning), measured.
-    CountedToy.step_state = chex.assert_max_traces(counting_step, n=4)
+        hook.__name__ = hook.__qualname__ = f"counted_{name}"  # chex keeps its counts by function name
+        return hook
+
+    # measured: 1 trace of each physics hook (see above); 12 of the observation hook (observe's call sites
+    # in reset and step, traced by init, the training step and the evaluation of both programs)
+    AGENT_OBS = 12
+    for name in traces:
+        limit = AGENT_OBS if name == "agent_obs" else 1
+        setattr(CountedToy, name, chex.assert_max_traces(counted(name), n=limit))
     trainer = make_trainer(Config(**TINY), CountedToy(episode_length=5))
     config = trainer.config
     state, _ = run_chunks(trainer, [0, 1], [make_hparams(config)] * 2, (False, True))
-    assert traces["n"] == 4
+    first = dict(traces)
+    assert first == {"step_state": 1, "reset_state": 1, "agent_obs": AGENT_OBS}
     for _ in range(2):
         state, _ = trainer.train_chunk_batch(state, True)
     other = trainer.init_batch(seed_keys([5, 6]), stack_hparams([make_hparams(config, actor_lr=1e-3)] * 2))
     trainer.train_chunk_batch(trainer.train_chunk_batch(other, False)[0], True)
-    assert traces["n"] == 4  # chex raises first if a fifth trace happens
+    assert traces == first  # chex raises first if one more trace happens
