@@ -1,10 +1,12 @@
 """CPIG learns on dense Navigation on CPU: its evaluation return clearly beats a uniform random policy.
 
-Measured on this project's 2-core CI-sized machine (2026-12-13, jax 0.10.2): random policy -24.4 over
-256 episodes (-22.4 over another 64: the per-episode spread is large); CPIG after 24k env steps (16 envs,
-8 updates per iteration, 64-wide networks) evaluates at about -19.5 (mean of the last three evaluations,
-seed 0), i.e. ~5 better; a 32-episode evaluation mean has a standard error of about 0.7, so the test asks
-for 2.0.
+The protocol of tests/algos/test_learning_baselines.py (16 envs, 17,600 env steps after a 1,600-step random
+warm-up, 64-wide networks, batch 128, 64 evaluation episodes every 1,600 steps), with 4 updates per
+iteration (4,000 updates). Measured on this project's 2-core machine (2026-12-22, jax 0.10.2, seeds 0 and 1
+vmapped side by side): random policy -24.41 over 256 episodes; CPIG's mean of the last three evaluations
+-20.61 and -20.93, i.e. 3.5-3.8 better (with 3 updates per iteration -21.47 and -21.34, still rising). A
+64-episode evaluation mean has a standard error of about 0.5, so the test asks for 2.0. (Before: 24,000
+steps with 8 updates per iteration and 32 episodes, about -19.5 for seed 0, at twice the time.)
 """
 
 import numpy as np
@@ -15,8 +17,8 @@ from cpig_jax.core.config import Config, validate
 from tests.learning_utils import random_policy_return, train_evals
 
 LEARN = dict(
-    env="navigation", n_envs=16, updates_per_step=8, eval_every=1600, eval_episodes=32, buffer_size=100_000,
-    batch_size=128, warmup_steps=3200, total_steps=24_000, actor_hidden=64, actor_layers=2,
+    env="navigation", n_envs=16, updates_per_step=4, eval_every=1600, eval_episodes=64, buffer_size=100_000,
+    batch_size=128, warmup_steps=1600, total_steps=17_600, actor_hidden=64, actor_layers=2,
     critic_hidden=(64, 64), code_dim=16, encoder_hidden=32, decoder_hidden=(64,), gamma=0.95,
     actor_lr=1e-3, critic_lr=1e-3,
 )  # fmt: skip
