@@ -15,6 +15,8 @@ evaluations; random = -24.41 (256 episodes). Wall times: the first with 1-2 othe
 (2026-12-15, with alpha 1 by default and cpig_wo_cp's 0.1; cpig_wo_cp seed 0 -20.56.)
 | cpig_dm    |    17,600 | 3,000                    |       -20.04 |       -20.48 |  45 / 103 |
 | cpig_dpm   |    17,600 | 3,000                    |       -19.78 |       -20.91 |  46 / 71 |
+(cpig_dm / cpig_dpm with 10 evaluation candidates instead of 50, 2026-12-22, seeds 0 and 1 vmapped:
+-20.50 / -21.27 and -20.02 / -20.83.)
 | cmae       |    17,600 | 8,000 critic / 4,000 actor, x 2 learners | -20.80 |     - | 385 |
 (cmae: 2026-12-15, its two learners make twice HATD3's updates; wall with load ~10 on the 2 cores, 214 s of it
 compiling; seed 1 not measured.)
@@ -54,9 +56,15 @@ SETTINGS = {
     "hasac": dict(OFF_POLICY, harl_hidden=(64, 64), batch_size=128, updates_per_step=4, hasac_alpha_lr=3e-3),
     # alpha as its spec's defaults (algos/cpig.py) give w/o-CP (its MSE reference loss at alpha 1: -23.19).
     "cpig_wo_cp": dict(OFF_POLICY, **CPIG_NETS, batch_size=128, updates_per_step=3, alpha=0.1),
-    # Diffusion-QL's N = 5 denoising steps (the default 10 is twice as slow on CPU), batch 64.
-    "cpig_dm": dict(OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5),
-    "cpig_dpm": dict(OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5),
+    # Diffusion-QL's N = 5 denoising steps (the default 10 is twice as slow on CPU), batch 64; the evaluation
+    # picks among 10 candidate actions instead of 50 (each candidate costs N network passes: 50 took a
+    # quarter of the test's time evaluating).
+    "cpig_dm": dict(
+        OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5, eval_candidates=10
+    ),
+    "cpig_dpm": dict(
+        OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5, eval_candidates=10
+    ),
     # CMAVEN: 64-wide utilities, batch 64, 4 updates per iteration, CEM 32 samples / 4 elites (FACMAC's
     # 64 / 6 cost twice as much on CPU), twin utility + mixer sets and the mixer's small weight-hypernetwork
     # init (the defaults).
