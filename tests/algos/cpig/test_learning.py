@@ -14,14 +14,11 @@ import pytest
 
 import envs
 from cpig_jax.core.config import Config, validate
+from tests.algos import test_learning_baselines as baselines
 from tests.learning_utils import random_policy_return, train_evals
 
-LEARN = dict(
-    env="navigation", n_envs=16, updates_per_step=4, eval_every=1600, eval_episodes=64, buffer_size=100_000,
-    batch_size=128, warmup_steps=1600, total_steps=17_600, actor_hidden=64, actor_layers=2,
-    critic_hidden=(64, 64), code_dim=16, encoder_hidden=32, decoder_hidden=(64,), gamma=0.95,
-    actor_lr=1e-3, critic_lr=1e-3,
-)  # fmt: skip
+# the baselines' off-policy protocol and CPIG networks, with CPIG's own batch and update count
+LEARN = dict(baselines.OFF_POLICY, **baselines.CPIG_NETS, batch_size=128, updates_per_step=4)
 
 
 @pytest.mark.slow
