@@ -50,6 +50,9 @@ CPIG_NETS = dict(
     actor_hidden=64, actor_layers=2, critic_hidden=(64, 64), code_dim=16, encoder_hidden=32,
     decoder_hidden=(64,),
 )  # fmt: skip
+DIFFUSION = dict(
+    OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5, eval_candidates=10
+)  # CPIG-DM's and CPIG-DPM's (see SETTINGS)
 SETTINGS = {
     "hatd3": dict(OFF_POLICY, harl_hidden=(64, 64), batch_size=128, updates_per_step=8),
     # Temperature lr 10x HARL's so that exploration anneals within the short run.
@@ -59,12 +62,8 @@ SETTINGS = {
     # Diffusion-QL's N = 5 denoising steps (the default 10 is twice as slow on CPU), batch 64; the evaluation
     # picks among 10 candidate actions instead of 50 (each candidate costs N network passes: 50 took a
     # quarter of the test's time evaluating).
-    "cpig_dm": dict(
-        OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5, eval_candidates=10
-    ),
-    "cpig_dpm": dict(
-        OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, diffusion_steps=5, eval_candidates=10
-    ),
+    "cpig_dm": DIFFUSION,
+    "cpig_dpm": DIFFUSION,
     # CMAVEN: 64-wide utilities, batch 64, 4 updates per iteration, CEM 32 samples / 4 elites (FACMAC's
     # 64 / 6 cost twice as much on CPU), twin utility + mixer sets and the mixer's small weight-hypernetwork
     # init (the defaults).
