@@ -98,7 +98,8 @@ PRESETS: dict[str, Preset] = {
         "CPU-scale protocol: CPIG, HATD3, HASAC and CPIG's exploration options (n-step 5, exploration noise "
         "0.3, both; w/o-CP and w/o-IG at n-step 5) on sparse Reacher4 and Navigation, 3 seeds, 100k steps, 5 "
         "cells side by side",
-        (reproduce_job("exploration", "exploration", "--scale", "cpu", "--parallel", "5"),),
+        (reproduce_job("exploration", "exploration", "--scale", "cpu", "--envs", "reacher4_2x1,navigation",
+                       "--parallel", "5"),),
         ("experiments/results/reproduce_cpu",),
     ),
     "table1-sparse-mpe": Preset(
@@ -118,7 +119,7 @@ PRESETS: dict[str, Preset] = {
     ),
     "options-mpe": Preset(
         "paper-protocol cells of CPIG's options on sparse Navigation (the exploration table's variants and "
-        "its three baselines); pick them with --algos, e.g. cpig_critic_ln",
+        "its three baselines; --envs reference for Reference's); pick them with --algos, e.g. cpig_critic_ln",
         (reproduce_job("navigation", "exploration", "--envs", "navigation", "--parallel", "2"),),
         ("experiments/results/reproduce",),
     ),

@@ -37,7 +37,8 @@ TABLE1_ALGOS = TABLE1_PAPER_ALGOS + ("mat", "cmaven", "cmae")  # the methods `re
 PAPER_AVERAGE_CLAIM = {"cpig": 291.9, "hasac": 244.3, "gap": 0.20}
 # CPIG with the options the exploration diagnosis motivates (docs/design_choices.md): HATD3's n-step TD
 # target on Reacher4 (5; on MPE HATD3's is 1, CPIG's default) and a larger Gaussian exploration noise; on
-# Navigation also the critic LayerNorm that the critic-value diagnosis motivates (`critic_layer_norm`).
+# Navigation also the critic LayerNorm that the critic-value diagnosis motivates (`critic_layer_norm`), which
+# Reference gets too.
 EXPLORATION_VARIANTS = {
     "reacher4_2x1": (
         "cpig_nstep5",
@@ -47,6 +48,7 @@ EXPLORATION_VARIANTS = {
         "cpig_wo_ig_nstep5",
     ),
     "navigation": ("cpig_noise0.3", "cpig_critic_ln"),
+    "reference": ("cpig_critic_ln",),
 }
 # run again in the exploration table's own cells, with the code that logs the stochasticity metrics
 EXPLORATION_BASELINES = ("cpig", "hatd3", "hasac")
