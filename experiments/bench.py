@@ -1016,8 +1016,9 @@ def update_config(env_name: str, algo_name: str, overrides: dict | None = None) 
     return config
 
 
-def compiled_update(env_name: str, algo_name: str, n_seeds: int = 1, overrides: dict | None = None):
-    """The compiled `jax.jit(jax.vmap(algo.update))` over `n_seeds` at `update_config`'s config."""
+def update_inputs(env_name: str, algo_name: str, overrides: dict | None = None):
+    """(algo, learner, batch, hparams) of ONE seed's update at `update_config`'s config, the last three as
+    shapes (`jax.eval_shape`)."""
     from cpig_jax.core.buffer import make_replay_buffer
     from cpig_jax.core.trainer import latent_shapes
 
@@ -1033,11 +1034,84 @@ def compiled_update(env_name: str, algo_name: str, n_seeds: int = 1, overrides: 
         lambda: buffer.sample(buffer.init(), jax.random.key(0), config.batch_size, hp.gamma)
     )
     learner = jax.eval_shape(lambda: algo.init(jax.random.key(0), hp))
+    return algo, learner, batch, jax.eval_shape(lambda: hp)
+
+
+def compiled_update(env_name: str, algo_name: str, n_seeds: int = 1, overrides: dict | None = None):
+    """The compiled `jax.jit(jax.vmap(algo.update))` over `n_seeds` at `update_config`'s config."""
+    algo, learner, batch, hp = update_inputs(env_name, algo_name, overrides)
     keys = jax.eval_shape(lambda: jax.random.split(jax.random.key(0), n_seeds))
     stack = lambda tree: jax.tree.map(lambda x: jax.ShapeDtypeStruct((n_seeds, *x.shape), x.dtype), tree)
-    update = jax.vmap(algo.update)
-    lowered = jax.jit(update).lower(stack(learner), stack(batch), keys, stack(jax.eval_shape(lambda: hp)))
+    lowered = jax.jit(jax.vmap(algo.update)).lower(stack(learner), stack(batch), keys, stack(hp))
     return lowered.compile()
+
+
+def network_of(name_stack: str) -> tuple[str, str]:
+    """(network, pass) of an op from its name stack, e.g. `transpose(jvp(vmap(ConsistencyNet)))/MLP_0/
+    Dense_1` -> ("ConsistencyNet", "backward"): the outermost flax module, with the transformations around
+    it stripped; "backward" where it is inside a `transpose` (the gradient's matmuls), else "forward"."""
+    top = name_stack.split("/")[0]
+    module = re.sub(r"^(?:\w+\()*|\)*$", "", top)
+    return module or "-", "backward" if "transpose(" in name_stack else "forward"
+
+
+def caller_of(traceback, package: str, entry: str) -> str:
+    """The function that the outermost frame of `package` named `entry` (an algorithm's `update`) called on
+    the way to an op: the learner step it belongs to (`update_actors`, `update_critics`, ...). JAX keeps
+    only the innermost few dozen frames of an op's traceback; where they stop short of `entry`, the
+    outermost frame of `package` that is kept; "-" when none is."""
+    names = [f.function_name for f in traceback.frames if f"/{package}/" in f.file_name]
+    outer = max((i for i, name in enumerate(names) if name.rsplit(".", 1)[-1] == entry), default=None)
+    if outer is None:
+        return names[-1] if names else "-"
+    return names[outer - 1] if outer > 0 else names[0]
+
+
+def dot_flops(
+    closed_jaxpr, package: str = "cpig_jax/algos", entry: str = "update"
+) -> dict[tuple[str, str, str], float]:
+    """Matmul FLOPs of a jaxpr (2 x output elements x contracted size per `dot_general`; a scan's body
+    counts `length` times) by (learner step, network, pass): where the work of an update is, which XLA's
+    cost model gives only as one total. A `while` loop's trip count is not in the jaxpr, so its body counts
+    once and its rows' step gets a " (per loop trip)" suffix (HATD3's sequential agent update runs its
+    body once per agent)."""
+    from jax.extend import core as jex_core
+
+    flops: dict[tuple[str, str, str], float] = {}
+
+    def walk(jaxpr, times: int, suffix: str) -> None:
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                (lhs_contract, _), _ = eqn.params["dimension_numbers"]
+                lhs = eqn.invars[0].aval.shape
+                n = 2 * math.prod(eqn.outvars[0].aval.shape) * math.prod(lhs[d] for d in lhs_contract)
+                step = caller_of(eqn.source_info.traceback, package, entry) + suffix
+                where = (step, *network_of(str(eqn.source_info.name_stack)))
+                flops[where] = flops.get(where, 0.0) + n * times
+            name = eqn.primitive.name
+            inner = times * (eqn.params["length"] if name == "scan" else 1)
+            for sub in jex_core.jaxprs_in_params(eqn.params):
+                walk(sub, inner, " (per loop trip)" if name == "while" else suffix)
+
+    walk(closed_jaxpr.jaxpr, 1, "")
+    return flops
+
+
+def flops_table(env_name: str, algo_name: str, overrides: dict | None = None) -> str:
+    """`dot_flops` of one seed's update as a markdown table, largest first, with each row's share."""
+    algo, learner, batch, hp = update_inputs(env_name, algo_name, overrides)
+    key = jax.eval_shape(lambda: jax.random.key(0))
+    flops = dot_flops(jax.make_jaxpr(algo.update)(learner, batch, key, hp))
+    total = sum(flops.values())
+    lines = [
+        f"{env_name} {algo_name}: {total / 1e9:.3f} GFLOP of matmuls per seed and update",
+        "",
+        "| learner step | network | pass | MFLOP | share |",
+        "|---|---|---|---:|---:|",
+    ]
+    for (step, net, pass_), n in sorted(flops.items(), key=lambda kv: -kv[1]):
+        lines.append(f"| {step} | {net} | {pass_} | {n / 1e6:.1f} | {n / total:.1%} |")
+    return "\n".join(lines)
 
 
 def cost_columns(compiled) -> dict[str, float]:
@@ -1120,7 +1194,11 @@ def run_census_update(args: argparse.Namespace) -> list[dict]:
             values = " | ".join(str(v) for v in counts.values())
             lines.append(f"| {env_name} | {algo_name} | {args.seeds} | {values} |")
     backend = f"backend: {jax.default_backend()}, threefry lowered as on {args.threefry_lowering}"
-    report(args, backend + "\n\n" + "\n".join(lines))
+    body = backend + "\n\n" + "\n".join(lines)
+    if args.flops:
+        tables = [flops_table(e, a, overrides) for e in args.envs for a in args.algos]
+        body += "\n\n" + "\n\n".join(tables)
+    report(args, body)
     return rows
 
 
@@ -1330,6 +1408,11 @@ def build_parser() -> argparse.ArgumentParser:
                 default=[],
                 metavar="KEY=VALUE",
                 help="config overrides, each given to the algorithms that have the key",
+            )
+            p.add_argument(
+                "--flops",
+                action="store_true",
+                help="also a table of one seed's update matmul FLOPs by learner step, network and pass",
             )
     return parser
 

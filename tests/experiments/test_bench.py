@@ -144,3 +144,61 @@ def test_count_ops_finds_ops_whose_result_type_is_a_long_tuple():
 }"""
     counts = bench.count_ops(hlo)
     assert (counts["fusion"], counts["while"], counts["dot"], counts["gather"]) == (2, 1, 1, 0)
+
+
+def test_dot_flops_counts_matmuls_worked_out_by_hand_by_network_and_pass():
+    """x [8,3] -> Dense(4) -> tanh -> Dense(5), its grad w.r.t. the parameters, inside a scan of 3:
+    forward 2*8*3*4 + 2*8*4*5 = 512 FLOPs, backward (dW2 = h^T g, dh = g W2^T, dW1 = x^T dh; no dx)
+    320 + 320 + 192 = 832, each x 3 trips; a while loop's body counts once, its rows marked."""
+    import flax.linen as nn
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.bench import dot_flops, network_of
+
+    class Net(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return nn.Dense(5)(jnp.tanh(nn.Dense(4)(x)))
+
+    net, x = Net(), jnp.ones((8, 3))
+    params = net.init(jax.random.key(0), x)
+    grad = jax.grad(lambda p: jnp.sum(net.apply(p, x)))
+
+    def body(carry, _):
+        return carry, grad(params)
+
+    def scanned(p):
+        return jax.lax.scan(body, 0.0, None, length=3)[1]
+
+    flops = dot_flops(jax.make_jaxpr(scanned)(params), package="tests/experiments", entry="scanned")
+    by_pass = {}
+    for (_, network, pass_), n in flops.items():
+        assert network == "Net"
+        by_pass[pass_] = by_pass.get(pass_, 0) + n
+    assert by_pass == {"forward": 3 * 512, "backward": 3 * 832}
+
+    looped = jax.make_jaxpr(
+        lambda p: jax.lax.while_loop(lambda c: c[0] < 2, lambda c: (c[0] + 1, grad(p)), (0, p))
+    )
+    flops = dot_flops(looped(params), package="tests/experiments")
+    assert sum(flops.values()) == 512 + 832 and all(s.endswith(" (per loop trip)") for s, _, _ in flops)
+    assert network_of("transpose(jvp(vmap(ConsistencyNet)))/MLP_0/Dense_1") == ("ConsistencyNet", "backward")
+    assert network_of("vmap(MLP)/Dense_0") == ("MLP", "forward") and network_of("") == ("-", "forward")
+
+
+def test_caller_of_names_the_learner_step_that_update_called():
+    from types import SimpleNamespace
+
+    from experiments.bench import caller_of
+
+    def traceback(*frames):  # innermost first, as JAX records them
+        return SimpleNamespace(frames=[SimpleNamespace(function_name=f, file_name=p) for p, f in frames])
+
+    pkg, other = "/r/cpig_jax/algos/cpig/learner.py", "/r/site-packages/jax/core.py"
+    full = traceback((pkg, "mlp"), (other, "bind"), (pkg, "update_actors"), (pkg, "update"), (other, "main"))
+    assert caller_of(full, "cpig_jax/algos", "update") == "update_actors"
+    cut = traceback((pkg, "mlp"), (other, "bind"), (pkg, "Nets.agent_step"))  # stops short of `update`
+    assert caller_of(cut, "cpig_jax/algos", "update") == "Nets.agent_step"
+    assert caller_of(traceback((pkg, "update")), "cpig_jax/algos", "update") == "update"
+    assert caller_of(traceback((other, "bind")), "cpig_jax/algos", "update") == "-"
