@@ -241,14 +241,27 @@ def cell_env_options(cell_dir: Path) -> dict:
     return dict(json.loads(path.read_text()).get("config", {}).get("env_options") or {})
 
 
+# The exploration table's baselines are Table I methods with Table I's settings, run again in the table's
+# own cells for the stochasticity metrics; where such a cell has not run, the same results set's Table I
+# cell stands in for its return (labelled STAND_IN_LABEL; its metrics are not shown).
+STAND_INS = {"exploration": "table1"}
+STAND_IN_LABEL = " (Table I)"
+
+
 def collect(layout: Layout, cells: list[tuple[str, str]], column: str) -> dict[str, dict[str, tuple]]:
     """task -> method -> (Stat of `column`, rows, the cell's sparse reward text); returns on the layout's
-    return scale; methods of a cell that has not run map to None."""
+    return scale; methods of a cell that has not run (and has no stand-in, STAND_INS) map to None."""
     found: dict[str, dict[str, tuple]] = {}
     for task, algo in cells:
         cell_dir = layout.cell_dir(task, algo)
         rows = read_cell(cell_dir)
         methods = found.setdefault(task, {})
+        label = algo
+        if rows is None and layout.table in STAND_INS and algo in EXPLORATION_BASELINES:
+            stand_in = cell_path(layout.out, STAND_INS[layout.table], task, layout.reward, algo)
+            rows = read_cell(stand_in)
+            if rows is not None:
+                cell_dir, label = stand_in, algo + STAND_IN_LABEL
         if rows is None:
             methods[algo] = None
             continue
@@ -256,7 +269,7 @@ def collect(layout: Layout, cells: list[tuple[str, str]], column: str) -> dict[s
         n_agents = options.get("n_agents", MPE_AGENTS.get(task, 1))
         rows = returns.scale_rows(rows, returns.return_factor(task, n_agents, layout.return_scale))
         reward = reward_text(task, layout.reward, options)
-        for method, group in methods_of(algo, rows).items():
+        for method, group in methods_of(label, rows).items():
             methods[method] = (last_stat(group, column), group, reward)
     return found
 
@@ -336,10 +349,16 @@ def note(table: str) -> str:
         "cell's sparse MPE reward (`all`: +1 on a step with every target covered, `per landmark` / `per "
         "agent`: +1 per covered target; r = the radius). Absolute returns need not match the paper's (the "
         "sparse thresholds are this project's); the ranking is what is checked."
+    ) + (
+        f" A baseline marked `{STAND_IN_LABEL.strip()}` has no cell of this table: its return is the same "
+        "results set's Table I cell (the same settings), not rerun with the stochasticity metrics."
+        if table in STAND_INS
+        else ""
     )
 
 
 def paper_value(table: str, task: str, method: str) -> float | None:
+    method = method.removesuffix(STAND_IN_LABEL)
     if table == "reacher":
         return REACHER_COVERAGE.get(method)
     if table == "table1" or method == "cpig":

@@ -108,6 +108,26 @@ def test_reacher_and_ablation_reports(tmp_path):
     assert "| navigation | 6.00 | cpig_wo_ig 9.00 | -33.3% |" in text  # the paper scale: x 3 agents
 
 
+def test_exploration_report_stands_in_table1_cells_for_its_missing_baselines(tmp_path):
+    """A baseline the exploration table has not rerun shows the same results set's Table I cell, marked;
+    one it has rerun shows its own; an option never has a stand-in; the metrics table reads own cells only."""
+    layout = rr.Layout(tmp_path, "exploration")
+    two_seeds(layout.cell_dir("navigation", "cpig_critic_ln"), 2, 4)
+    two_seeds(layout.cell_dir("navigation", "cpig"), -3, -3)  # rerun: its own cell wins over Table I's
+    table1 = rr.Layout(tmp_path, "table1")
+    for algo, value in {"cpig": 9, "hatd3": 1, "cpig_noise0.3": 7}.items():
+        two_seeds(table1.cell_dir("navigation", algo), value, value)
+    text = rr.report(layout, reproduce.cells("exploration", ["navigation"], None), write_figures=False)
+    assert "| navigation | cpig | - | 200 | 2 | -9.00 +- 0.00 | -3.00 +- 0.00 | 19.3 |" in text
+    assert "| navigation | hatd3 (Table I) | - | 200 | 2 | 3.00 +- 0.00 | 1.00 +- 0.00 | - |" in text
+    assert "| navigation | hasac | - | - | - | not run | - | - |" in text
+    assert "| navigation | cpig_noise0.3 | - | - | - | not run | - | - |" in text
+    assert "| navigation | cpig_critic_ln > hatd3 (Table I) > cpig | - |" in text
+    assert "`(Table I)` has no cell of this table" in text
+    metrics = text.split("action_std_total: first -> last |")[1]
+    assert "hatd3" not in metrics and "| navigation | cpig_critic_ln |" in metrics
+
+
 def test_report_only_on_an_empty_results_dir_says_not_run(tmp_path, capsys):
     assert reproduce.main(["table1", "--report-only", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
