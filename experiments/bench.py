@@ -43,6 +43,7 @@ if __package__ in (None, ""):  # run as a file: import this checkout's `envs`, `
 
 import envs  # noqa: E402
 from cpig_jax.algos import make_algorithm, registry  # noqa: E402
+from cpig_jax.algos.base import run_vmap  # noqa: E402
 from cpig_jax.core.config import Config, make_hparams, paper_config, validate  # noqa: E402
 from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams  # noqa: E402
 from cpig_jax.runs import spec as run_spec  # noqa: E402
@@ -570,7 +571,7 @@ def time_training(config: Config, n_seeds: int, repeats: int, devices: int = 1) 
         holder["state"], m = trainer.train_chunk_batch(holder["state"], True)
         return m
 
-    evaluate = jax.jit(jax.vmap(trainer.evaluate))
+    evaluate = jax.jit(run_vmap(trainer.evaluate))
     eval_keys = jax.vmap(jax.random.key)(np.arange(n_seeds))
     jax.block_until_ready(evaluate(holder["state"], eval_keys))
     chunk_s = median_seconds(chunk, repeats)
@@ -1038,11 +1039,11 @@ def update_inputs(env_name: str, algo_name: str, overrides: dict | None = None):
 
 
 def compiled_update(env_name: str, algo_name: str, n_seeds: int = 1, overrides: dict | None = None):
-    """The compiled `jax.jit(jax.vmap(algo.update))` over `n_seeds` at `update_config`'s config."""
+    """The compiled `jax.jit(run_vmap(algo.update))` over `n_seeds` at `update_config`'s config."""
     algo, learner, batch, hp = update_inputs(env_name, algo_name, overrides)
     keys = jax.eval_shape(lambda: jax.random.split(jax.random.key(0), n_seeds))
     stack = lambda tree: jax.tree.map(lambda x: jax.ShapeDtypeStruct((n_seeds, *x.shape), x.dtype), tree)
-    lowered = jax.jit(jax.vmap(algo.update)).lower(stack(learner), stack(batch), keys, stack(hp))
+    lowered = jax.jit(run_vmap(algo.update)).lower(stack(learner), stack(batch), keys, stack(hp))
     return lowered.compile()
 
 
@@ -1217,8 +1218,8 @@ def chunk_census(env_name: str, algo_name: str, n_seeds: int) -> tuple[dict[str,
     algo, algo_acting, buffer, trainer_iteration = trainer.parts
     keys = jax.random.split(jax.random.key(0), n_seeds)
     hp = jax.vmap(lambda _: make_hparams(config))(keys)
-    state = jax.eval_shape(jax.vmap(trainer.init), keys, hp)
-    vm = jax.vmap
+    state = jax.eval_shape(run_vmap(trainer.init), keys, hp)
+    vm = run_vmap  # over the seeds, as the trainer
     key = jax.eval_shape(lambda: keys)
     act = lambda s, k: vm(lambda s, k: algo_acting.act(s.learner, s.rollout, k, s.hparams, True))(s, k)
     actions = jax.eval_shape(act, state, key)
@@ -1239,7 +1240,7 @@ def chunk_census(env_name: str, algo_name: str, n_seeds: int) -> tuple[dict[str,
     def sample(s, k):
         def one(s, k):
             draw = lambda k: buffer.sample(s.buffer, k, config.batch_size, s.hparams.gamma)
-            return vm(draw)(jax.random.split(k, config.updates_per_step))
+            return jax.vmap(draw)(jax.random.split(k, config.updates_per_step))
 
         return vm(one)(s, k)
 

@@ -35,6 +35,27 @@ import jax.numpy as jnp
 
 from cpig_jax.core.types import Batch, Trajectory  # noqa: F401  (re-exported: the learners' input types)
 
+# The trainer vmaps every learner function over the runs (seeds x sweep points) under this axis name.
+RUN_AXIS = "run"
+
+
+def run_vmap(fn: Callable, **kwargs) -> Callable:
+    """`jax.vmap(fn, **kwargs)` over the runs, as the trainer (and whatever compiles its parts) does."""
+    return jax.vmap(fn, axis_name=RUN_AXIS, **kwargs)
+
+
+def in_lockstep(predicate: jax.Array) -> jax.Array:
+    """A boolean that is the same in every run (a function of the update count, which all runs share), as
+    ONE value for all of them under `run_vmap`, so that a `lax.cond` on it stays a conditional: vmap turns
+    a cond on a predicate batched over the runs into both branches for every run and a select (HATD3's
+    delayed actor update computed at every critic step). It is the AND over the runs, so only for values
+    equal in all of them. Where no run axis is bound (a learner called alone or under a plain vmap) the
+    predicate is returned as it is. Over several devices the AND is a one-scalar all-reduce."""
+    try:
+        return jax.lax.pmin(predicate.astype(jnp.int32), RUN_AXIS) > 0
+    except NameError:  # RUN_AXIS unbound
+        return predicate
+
 
 class Algorithm(NamedTuple):
     name: str

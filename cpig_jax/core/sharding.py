@@ -2,8 +2,9 @@
 
 Every TrainState leaf carries the run axis first (the trainer vmaps over it), and runs never talk to each
 other, so splitting that axis over a 1-D mesh ("runs") is pure data parallelism: each device computes its
-own runs with no collectives, and seed i gives the same numbers on 1 or N devices up to float rounding
-of a different per-device batch size.
+own runs with no collectives (but one: HATD3's delayed-update predicate, equal in every run, is ANDed over
+them, `algos.base.in_lockstep`, a one-scalar all-reduce per update), and seed i gives the same numbers on 1
+or N devices up to float rounding of a different per-device batch size.
 
 - `run_mesh(n_devices)`: a Mesh over the first `n_devices` local devices.
 - `shard_runs(tree, mesh)`: put a pytree's run axis on the mesh (scalars replicated).
@@ -30,6 +31,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from cpig_jax.algos.base import run_vmap
 from cpig_jax.core.trainer import Trainer
 
 RUN_AXIS = "runs"
@@ -137,9 +139,9 @@ def sharded_trainer(trainer: Trainer, mesh: Mesh) -> Trainer:
     (vmap's outputs always do), so one sharding covers the whole pytree.
     """
     runs = run_sharding(mesh)
-    init_jit = jax.jit(jax.vmap(trainer.init), in_shardings=runs, out_shardings=runs)
+    init_jit = jax.jit(run_vmap(trainer.init), in_shardings=runs, out_shardings=runs)
     chunk_jit = jax.jit(
-        jax.vmap(trainer.train_chunk, in_axes=(0, None)),
+        run_vmap(trainer.train_chunk, in_axes=(0, None)),
         static_argnums=1,
         donate_argnums=0,
         in_shardings=runs,

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from cpig_jax.algos import make_algorithm
-from cpig_jax.algos.base import Algorithm
+from cpig_jax.algos.base import Algorithm, run_vmap
 from cpig_jax.core.buffer import BufferState, make_replay_buffer
 from cpig_jax.core.config import Config, HParams, make_hparams
 from cpig_jax.core.types import Trajectory, Transition
@@ -325,8 +325,8 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         metrics["env_steps"] = state.env_steps
         return state.replace(key=key), metrics
 
-    init_batch = jax.jit(jax.vmap(init))
-    train_chunk_batch = jax.jit(jax.vmap(train_chunk, in_axes=(0, None)), static_argnums=1, donate_argnums=0)
+    init_batch = jax.jit(run_vmap(init))
+    train_chunk_batch = jax.jit(run_vmap(train_chunk, in_axes=(0, None)), static_argnums=1, donate_argnums=0)
     return Trainer(
         config,
         env,

@@ -106,6 +106,31 @@ def test_td3_policy_delay_actor_and_targets_change_only_every_second_update(hatd
         assert float(metrics[k - 1]["actor_updated"]) == float(due)
 
 
+def test_hatd3_under_the_run_vmap_skips_the_actor_update_instead_of_selecting_it(hatd3_run):
+    """The runs' step counts are equal, so `in_lockstep` makes the delay's predicate one value for all runs:
+    under the trainer's `run_vmap` the update keeps a real conditional (a plain vmap turns it into both
+    branches and a select), with the same numbers as the plain vmap at an actor step and between two."""
+    from cpig_jax.algos.base import RUN_AXIS, in_lockstep, run_vmap
+
+    env, config, hp, batch = (hatd3_run[k] for k in ("env", "config", "hp", "batch"))
+    algo = hatd3.make_hatd3(config, env)
+    two = lambda tree: jax.tree.map(lambda x: jnp.stack([x, x]), tree)
+    keys = jax.random.split(jax.random.key(7), 2)
+    for learner in hatd3_run["learners"][1:3]:  # step 1 (the next update is an actor step) and step 2
+        args = (two(learner), two(batch), keys, two(hp))
+        jaxpr_run = str(jax.make_jaxpr(run_vmap(algo.update))(*args))
+        jaxpr_plain = str(jax.make_jaxpr(jax.vmap(algo.update))(*args))
+        assert (jaxpr_run.count(" cond["), jaxpr_plain.count(" cond[")) == (1, 0)
+        got, want = jax.jit(run_vmap(algo.update))(*args), jax.jit(jax.vmap(algo.update))(*args)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(a, b)
+    # the AND over the runs, unbatched; unchanged where no run axis is bound
+    out = run_vmap(lambda p: in_lockstep(p) + jnp.zeros((), bool))(jnp.array([True, False, True]))
+    np.testing.assert_array_equal(out, [False, False, False])
+    np.testing.assert_array_equal(jax.vmap(in_lockstep)(jnp.array([True, False])), [True, False])
+    assert RUN_AXIS == "run"
+
+
 def test_hatd3_second_agent_sees_first_agents_updated_action(hatd3_run):
     """Fixed order (0, 1): agent 1's gradient step must use Q1(s, [mu_0^new(o_0), mu_1(o_1)]), i.e. agent 0's
     action AFTER its own update; we redo that step by hand and compare. Checked at the second actor update

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from cpig_jax.algos.base import Algorithm, bind_steps, env_sizes
+from cpig_jax.algos.base import Algorithm, bind_steps, env_sizes, in_lockstep
 from cpig_jax.algos.harl.sequential import HARL_COMMON, HARL_SETTINGS, random_order, sequential_update
 from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.core.buffer import Batch
@@ -225,7 +225,9 @@ def update(nets: HATD3Nets, learner: HATD3Learner, batch: Batch, key: jax.Array,
     learner, critic_loss = update_critic(nets, learner, batch, next_actions, noise_key, hp)
     joint = jnp.swapaxes(actions * nets.action_mask[:, None], 0, 1)  # [B, n_agents, A]
     q_policy = nets.critic.apply_first(learner.critic, batch.global_state, joint)
-    due = actor_update_due(learner.step, nets.config.hatd3_policy_delay)
+    # one predicate for all runs: their step counts are equal, so the actors' update is skipped, not
+    # computed and discarded, on the steps without one (`in_lockstep`)
+    due = in_lockstep(actor_update_due(learner.step, nets.config.hatd3_policy_delay))
     learner = jax.lax.cond(
         due, lambda lr: update_actors(nets, lr, batch, joint, actor_key, hp), lambda lr: lr, learner
     )
