@@ -35,13 +35,14 @@ import jax.numpy as jnp
 
 from cpig_jax.core.types import Batch, Trajectory  # noqa: F401  (re-exported: the learners' input types)
 
-# The trainer vmaps every learner function over the runs (seeds x sweep points) under this axis name.
-RUN_AXIS = "run"
+# The trainer vmaps every learner function over the runs (seeds x sweep points) under this axis name (a vmap
+# axis; `core.sharding.RUN_AXIS` names the device mesh's axis those runs are split over).
+RUN_VMAP_AXIS = "run"
 
 
 def run_vmap(fn: Callable, **kwargs) -> Callable:
     """`jax.vmap(fn, **kwargs)` over the runs, as the trainer (and whatever compiles its parts) does."""
-    return jax.vmap(fn, axis_name=RUN_AXIS, **kwargs)
+    return jax.vmap(fn, axis_name=RUN_VMAP_AXIS, **kwargs)
 
 
 def in_lockstep(predicate: jax.Array) -> jax.Array:
@@ -52,8 +53,8 @@ def in_lockstep(predicate: jax.Array) -> jax.Array:
     equal in all of them. Where no run axis is bound (a learner called alone or under a plain vmap) the
     predicate is returned as it is. Over several devices the AND is a one-scalar all-reduce."""
     try:
-        return jax.lax.pmin(predicate.astype(jnp.int32), RUN_AXIS) > 0
-    except NameError:  # RUN_AXIS unbound
+        return jax.lax.pmin(predicate.astype(jnp.int32), RUN_VMAP_AXIS) > 0
+    except NameError:  # RUN_VMAP_AXIS unbound
         return predicate
 
 

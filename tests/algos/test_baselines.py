@@ -110,7 +110,7 @@ def test_hatd3_under_the_run_vmap_skips_the_actor_update_instead_of_selecting_it
     """The runs' step counts are equal, so `in_lockstep` makes the delay's predicate one value for all runs:
     under the trainer's `run_vmap` the update keeps a real conditional (a plain vmap turns it into both
     branches and a select), with the same numbers as the plain vmap at an actor step and between two."""
-    from cpig_jax.algos.base import RUN_AXIS, in_lockstep, run_vmap
+    from cpig_jax.algos.base import RUN_VMAP_AXIS, in_lockstep, run_vmap
 
     env, config, hp, batch = (hatd3_run[k] for k in ("env", "config", "hp", "batch"))
     algo = hatd3.make_hatd3(config, env)
@@ -128,7 +128,7 @@ def test_hatd3_under_the_run_vmap_skips_the_actor_update_instead_of_selecting_it
     out = run_vmap(lambda p: in_lockstep(p) + jnp.zeros((), bool))(jnp.array([True, False, True]))
     np.testing.assert_array_equal(out, [False, False, False])
     np.testing.assert_array_equal(jax.vmap(in_lockstep)(jnp.array([True, False])), [True, False])
-    assert RUN_AXIS == "run"
+    assert RUN_VMAP_AXIS == "run"
 
 
 def test_hatd3_second_agent_sees_first_agents_updated_action(hatd3_run):
