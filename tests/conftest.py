@@ -18,6 +18,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from pathlib import Path
 
 import jax
 import pytest
@@ -52,6 +53,7 @@ if EMITTER_FLAG not in _flags and _xla_accepts(f"{EMITTER_FLAG}=false"):
 os.environ["XLA_FLAGS"] = _flags.strip()
 
 TOP_MODULES = 15  # rows of the per-module time table printed at the end
+TOP_PROGRAMS = 10  # rows of the per-program compile table printed at the end
 KEEP_VAR = "CPIG_TEST_JAX_CACHE_DIR"
 CACHE_ENV = {
     # Cache every program, however quick to compile: the tiny test configs compile in well under the
@@ -59,10 +61,14 @@ CACHE_ENV = {
     "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
     "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
 }
+SLOW_COMPILE_S = 0.5  # compiles shorter than this (mostly cache loads) stay out of the program table
 _CACHE_DIR = pytest.StashKey[str]()
 _WORKER_STATS = pytest.StashKey[list]()
 _stats = {"hits": 0, "misses": 0, "compile_s": 0.0}
 _compile_by_module: dict[str, float] = {}  # XLA seconds per test module (fixtures included), this process
+# XLA seconds and compiles per jitted program name (`jit(train_chunk)`, ...) and test module, this process:
+# which program to share or shrink. Persistent-cache loads count too, at their (small) load time.
+_compile_by_program: dict[str, dict[str, list]] = {}
 _wall_by_module: dict[str, float] = {}  # setup + call + teardown seconds per test module (the controller's)
 _current_module = ["(collection)"]
 _owned_dir: str | None = None
@@ -75,11 +81,15 @@ def _count_event(event: str, **_: object) -> None:
         _stats["misses"] += 1
 
 
-def _count_duration(event: str, duration_secs: float, **_: object) -> None:
+def _count_duration(event: str, duration_secs: float, fun_name: str = "?", **_: object) -> None:
     if event == "/jax/core/compile/backend_compile_duration":
         _stats["compile_s"] += duration_secs
         module = _current_module[0]
         _compile_by_module[module] = _compile_by_module.get(module, 0.0) + duration_secs
+        if duration_secs >= SLOW_COMPILE_S:
+            entry = _compile_by_program.setdefault(str(fun_name), {}).setdefault(module, [0, 0.0])
+            entry[0] += 1
+            entry[1] += duration_secs
 
 
 def _use_cache(cache_dir: str) -> None:
@@ -171,7 +181,11 @@ def pytest_runtest_logreport(report: pytest.TestReport) -> None:
 def pytest_sessionfinish(session: pytest.Session) -> None:
     workeroutput = getattr(session.config, "workeroutput", None)
     if workeroutput is not None:
-        workeroutput["jax_cache_stats"] = {**_stats, "by_module": dict(_compile_by_module)}
+        workeroutput["jax_cache_stats"] = {
+            **_stats,
+            "by_module": dict(_compile_by_module),
+            "by_program": _compile_by_program,
+        }
 
 
 def pytest_terminal_summary(terminalreporter, config: pytest.Config) -> None:
@@ -194,6 +208,36 @@ def pytest_terminal_summary(terminalreporter, config: pytest.Config) -> None:
         terminalreporter.write_line("slowest test modules (wall s, of it XLA compiling in-process s):")
         for module, wall in top:
             terminalreporter.write_line(f"  {wall:7.1f} {compile_by.get(module, 0.0):7.1f}  {module}")
+    by_program = [_compile_by_program, *(s.get("by_program", {}) for s in stats[1:])]
+    write_program_table(terminalreporter, by_program)
+
+
+def write_program_table(terminalreporter, tables: list[dict[str, dict[str, list]]]) -> None:
+    """The jitted programs that took the most XLA seconds over all processes' tables (name -> module ->
+    [compiles, seconds]), each with its compile count and the modules that compiled it most."""
+    merged: dict[str, dict[str, list]] = {}
+    for table in tables:
+        for name, modules in table.items():
+            for module, (count, seconds) in modules.items():
+                entry = merged.setdefault(name, {}).setdefault(module, [0, 0.0])
+                entry[0] += count
+                entry[1] += seconds
+
+    def total(modules: dict[str, list]) -> float:
+        return sum(seconds for _, seconds in modules.values())
+
+    top = sorted(merged.items(), key=lambda kv: -total(kv[1]))[:TOP_PROGRAMS]
+    if not top:
+        return
+    terminalreporter.write_line(
+        f"programs that took the most XLA compiling (s, compiles of at least {SLOW_COMPILE_S} s, program, "
+        "the modules that compiled it most):"
+    )
+    for name, modules in top:
+        count = sum(c for c, _ in modules.values())
+        most = sorted(modules.items(), key=lambda kv: -kv[1][1])[:3]
+        where = ", ".join(f"{Path(m).name} {c}x {s:.0f} s" for m, (c, s) in most)
+        terminalreporter.write_line(f"  {total(modules):7.1f} {count:4d}  {name}: {where}")
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
