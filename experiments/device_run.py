@@ -96,8 +96,8 @@ PRESETS: dict[str, Preset] = {
     ),
     "exploration-cpu": Preset(
         "CPU-scale protocol: CPIG, HATD3, HASAC and CPIG's exploration options (n-step 5, exploration noise "
-        "0.3, both; w/o-CP and w/o-IG at n-step 5) on sparse Reacher4 and Navigation, 3 seeds, 100k steps, 5 "
-        "cells side by side",
+        "0.3, both; w/o-CP and w/o-IG at n-step 5; the critic LayerNorm) on sparse Reacher4 and Navigation, "
+        "3 seeds, 100k steps, 5 cells side by side",
         (reproduce_job("exploration", "exploration", "--scale", "cpu", "--envs", "reacher4_2x1,navigation",
                        "--parallel", "5"),),
         ("experiments/results/reproduce_cpu",),

@@ -46,6 +46,7 @@ EXPLORATION_VARIANTS = {
         "cpig_nstep5_noise0.3",
         "cpig_wo_cp_nstep5",
         "cpig_wo_ig_nstep5",
+        "cpig_critic_ln",
     ),
     "navigation": ("cpig_noise0.3", "cpig_critic_ln"),
     "reference": ("cpig_critic_ln",),
