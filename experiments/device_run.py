@@ -173,6 +173,22 @@ PRESETS: dict[str, Preset] = {
         ),
         sequential=True,
     ),
+    "mjx-flags": Preset(
+        "XLA GPU options against the MJX env step (bench.py envs-mjx: HalfCheetah 2x3, 1 and 10 envs; MJX's "
+        "constraint solver is a data-dependent while loop, whose predicate the GPU reads back every "
+        "iteration unless a command buffer holds the loop), one job after the other: the default, command "
+        "buffers off, command buffers over while loops and conditionals too",
+        tuple(
+            Job(
+                f"envs-mjx-{name}",
+                (PY, "experiments/bench.py", "envs-mjx", "--envs", "halfcheetah_2x3", "--batches", "1,10",
+                 "--out", f"{{out}}/envs-mjx-{name}.md"),
+                env=(("XLA_FLAGS", flags),) if flags is not None else (),
+            )
+            for name, flags in XLA_VARIANTS.items()
+        ),
+        sequential=True,
+    ),
 }  # fmt: skip
 
 
