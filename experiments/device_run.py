@@ -134,7 +134,8 @@ PRESETS: dict[str, Preset] = {
     ),
     "speed": Preset(
         "bench.py time section 1 rows (Navigation, HalfCheetah 2x3; HATD3, CPIG, MAT, CMAVEN, CMAE; 1 and 5 "
-        "seeds) and the real run's throughput (CPIG, sparse Navigation, 5 seeds, 100k steps)",
+        "seeds), then the real run's throughput (CPIG, sparse Navigation, 5 seeds, 100k steps); one job "
+        "after the other, so that neither timing shares the card",
         (
             Job(
                 "bench",
@@ -148,6 +149,7 @@ PRESETS: dict[str, Preset] = {
                  "--steps", "100000", "--out", "/tmp/device_run/navigation"),
             ),
         ),
+        sequential=True,
     ),
     "speed-flags": Preset(
         "XLA GPU options against the real loop's iteration (bench.py train: CPIG on dense "

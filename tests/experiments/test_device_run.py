@@ -59,6 +59,14 @@ def test_algos_replace_a_bench_jobs_methods_and_leave_jobs_without_the_option_al
     assert bench.count("--envs") == 1 and bench[bench.index("--envs") + 1] == "halfcheetah_2x3"
 
 
+def test_presets_that_time_run_their_jobs_one_after_the_other():
+    """A timing beside another job on the card measures both: the timing presets are sequential, also after
+    their options are replaced."""
+    for name in ("speed", "speed-flags", "mjx-flags"):
+        assert device_run.PRESETS[name].sequential, name
+        assert device_run.with_options(device_run.PRESETS[name], {"--envs": "navigation"}).sequential, name
+
+
 def test_algos_replace_the_reproduction_jobs_methods_and_isolated_jobs_write_outside_the_repo(tmp_path):
     preset = device_run.with_options(device_run.PRESETS["table1-cpu-mpe"], {"--algos": "cmae,cpig"})
     for job in preset.jobs:
