@@ -71,15 +71,27 @@ def reproduce_job(name: str, *args: str) -> Job:
     return Job(name, (*REPRODUCE, *args, *NO_MD), budgeted=True)
 
 
-# XLA_FLAGS variants of the `speed-flags` preset (None: the image's defaults). XLA's GPU command buffers
-# (CUDA graphs) cover fusions and library calls by default; WHILE and CONDITIONAL put whole loops (the
-# training chunk's scans) into graphs too, where the driver supports conditional nodes.
+# XLA_FLAGS variants of the `speed-flags` and `mjx-flags` presets (None: the image's defaults). XLA's GPU
+# command buffers (CUDA graphs) cover fusions and library calls by default; WHILE and CONDITIONAL put whole
+# loops (the training chunk's scans, MJX's solver loop) into graphs too, where the driver supports
+# conditional nodes.
 COMMAND_BUFFER_ALL = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 XLA_VARIANTS: dict[str, str | None] = {
     "default": None,
     "no-command-buffers": "--xla_gpu_enable_command_buffer=",
     "command-buffers-loops": f"--xla_gpu_enable_command_buffer={COMMAND_BUFFER_ALL}",
 }
+
+
+def xla_variant_jobs(prefix: str, *argv: str) -> tuple[Job, ...]:
+    """One job per XLA_VARIANTS setting, named `<prefix>-<variant>`: `argv` with `{variant}` filled in, under
+    that setting's XLA_FLAGS."""
+    return tuple(
+        Job(f"{prefix}-{name}", tuple(a.replace("{variant}", name) for a in argv),
+            env=(("XLA_FLAGS", flags),) if flags is not None else ())
+        for name, flags in XLA_VARIANTS.items()
+    )  # fmt: skip
+
 
 PRESETS: dict[str, Preset] = {
     "table1-cpu-mpe": Preset(
@@ -156,15 +168,10 @@ PRESETS: dict[str, Preset] = {
         "Navigation, 10 envs x 10 updates per iteration, 1 and 5 seeds), one job after the other: the "
         "default, command buffers off, command buffers over while loops and conditionals too; then a "
         "profile of the 5-seed chunk (experiments/profile_chunk.py)",
-        tuple(
-            Job(
-                f"train-{name}",
-                (PY, "experiments/bench.py", "train", "--env", "navigation", "--algos", "cpig",
-                 "--seeds", "1,5", "--n-envs", "10", "--updates-per-step", "10", "--iters", "20",
-                 "--repeats", "3", "--out", f"{{out}}/train-{name}.md"),
-                env=(("XLA_FLAGS", flags),) if flags is not None else (),
-            )
-            for name, flags in XLA_VARIANTS.items()
+        xla_variant_jobs(
+            "train", PY, "experiments/bench.py", "train", "--env", "navigation", "--algos", "cpig",
+            "--seeds", "1,5", "--n-envs", "10", "--updates-per-step", "10", "--iters", "20",
+            "--repeats", "3", "--out", "{out}/train-{variant}.md",
         )
         + (
             Job(
@@ -180,14 +187,9 @@ PRESETS: dict[str, Preset] = {
         "constraint solver is a data-dependent while loop, whose predicate the GPU reads back every "
         "iteration unless a command buffer holds the loop), one job after the other: the default, command "
         "buffers off, command buffers over while loops and conditionals too",
-        tuple(
-            Job(
-                f"envs-mjx-{name}",
-                (PY, "experiments/bench.py", "envs-mjx", "--envs", "halfcheetah_2x3", "--batches", "1,10",
-                 "--out", f"{{out}}/envs-mjx-{name}.md"),
-                env=(("XLA_FLAGS", flags),) if flags is not None else (),
-            )
-            for name, flags in XLA_VARIANTS.items()
+        xla_variant_jobs(
+            "envs-mjx", PY, "experiments/bench.py", "envs-mjx", "--envs", "halfcheetah_2x3", "--batches",
+            "1,10", "--out", "{out}/envs-mjx-{variant}.md",
         ),
         sequential=True,
     ),
