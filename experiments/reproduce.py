@@ -336,12 +336,18 @@ def part_dir(whole: Path, first_seed: int, n_seeds: int) -> Path:
 
 
 def merged_seeds(whole: Path, steps: int) -> set[int]:
-    """The seeds a cell holds at `steps` or more, in every sweep point (summary.json)."""
-    summary = read_summary(whole)
-    points = [p for p in (summary or {}).get("points", []) if p["final_step"] >= steps]
-    if not points or len(points) < len(summary["points"]):
+    """The seeds a cell holds at `steps` or more, in every sweep point (its metrics.csv: a part stopped short
+    leaves its seeds out, the other parts' seeds stay in)."""
+    from cpig_jax.runs import outputs
+
+    rows = rr.read_cell(whole, every_step=True)
+    if rows is None:
         return set()
-    return set.intersection(*(set(p["seeds"]) for p in points))
+    done = [
+        {seed for seed, last in outputs.last_step_by_seed(group).items() if last >= steps}
+        for group in outputs.group_by_point(rows, rr.sweep_keys_of(rows)).values()
+    ]
+    return set.intersection(*done)
 
 
 def plan_part(cell: Cell, scale: Scale, args: argparse.Namespace) -> Cell:
@@ -433,14 +439,23 @@ def merge_part(part: Cell, scale: Scale) -> None:
         for q, d in zip(parts, part_dirs, strict=True)
     )
     (whole / "log.txt").write_text(f"This cell was made in seed parts; each part's log:\n{logs}\n")
-    write_whole_cell_json(part, scale, part_dirs, seeds)
+    short = {
+        seed: last
+        for group in outputs.group_by_point(rows, sweep_keys).values()
+        for seed, last in outputs.last_step_by_seed(group).items()
+        if last < part.steps
+    }
+    write_whole_cell_json(part, scale, part_dirs, seeds, short)
     for name in ("metrics.csv", "curve.png"):
         (src / name).unlink(missing_ok=True)
     print(f"[merge] {part.name} -> {whole.name}: seeds {', '.join(map(str, seeds))}", flush=True)
 
 
-def write_whole_cell_json(part: Cell, scale: Scale, part_dirs: list[Path], seeds: list[int]) -> None:
-    """The cell's cell.json from its parts': every part's sessions (each with its seeds), one device line."""
+def write_whole_cell_json(
+    part: Cell, scale: Scale, part_dirs: list[Path], seeds: list[int], short: dict[int, int]
+) -> None:
+    """The cell's cell.json from its parts': every part's sessions (each with its seeds), one device line; its
+    status names the seeds that stopped short of the cell's steps (`short`: seed -> its last step)."""
     from cpig_jax.runs import outputs
 
     found = [d for d in part_dirs if (d / "cell.json").exists()]
@@ -455,7 +470,16 @@ def write_whole_cell_json(part: Cell, scale: Scale, part_dirs: list[Path], seeds
     record = {
         **records[0],
         "cell": part.whole.name,
-        "status": "done" if len(seeds) >= n else f"{len(seeds)} of {n} seeds",
+        "status": "; ".join(
+            [
+                "done" if len(seeds) >= n and not short else f"{len(seeds)} of {n} seeds",
+                *(
+                    f"seed(s) {', '.join(str(s) for s, last in short.items() if last == step)} stopped at "
+                    f"step {step:,} of {part.steps:,}"
+                    for step in sorted(set(short.values()))
+                ),
+            ]
+        ),
         "seeds": seeds,
         "device": "; ".join(devices),
         "platform": "; ".join(dict.fromkeys(r["platform"] for r in records)),

@@ -92,12 +92,16 @@ def cell_path(out: Path, table: str, task: str, reward: str, algo: str) -> Path:
     return out / CELL_TABLES.get(table, table) / cell_name(task, reward, algo)
 
 
-def read_cell(cell_dir: Path) -> list[dict] | None:
+def read_cell(cell_dir: Path, *, every_step: bool = False) -> list[dict] | None:
+    """A cell's metrics.csv rows, up to the last step all seeds of each sweep point reached (a cell merged
+    from seed parts may hold a part stopped short); `every_step`: all of them."""
     path = cell_dir / "metrics.csv"
     if not path.exists():
         return None
     _, rows = outputs.read_rows(path)
-    return rows or None
+    if not rows:
+        return None
+    return rows if every_step else outputs.reached_by_every_seed(rows, sweep_keys_of(rows))
 
 
 def sweep_keys_of(rows: list[dict]) -> tuple[str, ...]:

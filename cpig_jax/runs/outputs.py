@@ -206,6 +206,28 @@ def group_by_point(
     return groups
 
 
+def reached_by_every_seed(rows: list[dict[str, Any]], sweep_keys: tuple[str, ...]) -> list[dict[str, Any]]:
+    """The rows up to the last step that every seed of their sweep point reached.
+
+    The seeds of one run step in lockstep, so this keeps every row of it; a cell merged from seed parts
+    (experiments/reproduce.py) can hold a part stopped short, and a curve or final value past that step would
+    be a mean over fewer seeds than its label says. The rows past it stay in metrics.csv.
+    """
+    keep = []
+    for group in group_by_point(rows, sweep_keys).values():
+        common = min(last_step_by_seed(group).values())
+        keep += [r for r in group if r["step"] <= common]
+    return keep if len(keep) < len(rows) else rows
+
+
+def last_step_by_seed(rows: list[dict[str, Any]]) -> dict[int, int]:
+    """seed -> the last step it has a row at (one sweep point's rows)."""
+    last: dict[int, int] = {}
+    for r in rows:
+        last[r["seed"]] = max(last.get(r["seed"], r["step"]), r["step"])
+    return last
+
+
 def eval_curve(rows: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(steps, mean over seeds, std over seeds) of eval_return for one sweep point."""
     steps = np.array(sorted({r["step"] for r in rows}))
@@ -222,9 +244,10 @@ def point_label(sweep_keys: tuple[str, ...], point: tuple) -> str:
 
 
 def summarize(rows: list[dict[str, Any]], sweep_keys: tuple[str, ...]) -> dict[str, Any]:
-    """Final eval return mean/std over seeds per sweep point, and the best (point, step) mean."""
+    """Final eval return mean/std over seeds per sweep point (at the last step all its seeds reached), and the
+    best (point, step) mean."""
     points, best = [], None
-    for point, group in group_by_point(rows, sweep_keys).items():
+    for point, group in group_by_point(reached_by_every_seed(rows, sweep_keys), sweep_keys).items():
         steps, means, stds = eval_curve(group)
         finite = np.where(np.isfinite(means), means, -np.inf)
         top = int(np.argmax(finite))
@@ -256,14 +279,15 @@ def _json_float(x: float) -> float | None:
 
 
 def plot_curve(rows: list[dict[str, Any]], sweep_keys: tuple[str, ...], path: Path, title: str) -> None:
-    """Eval return vs env steps: mean over seeds, +- std band, one line per sweep point."""
+    """Eval return vs env steps: mean over seeds, +- std band, one line per sweep point (up to the last step
+    all its seeds reached)."""
     import matplotlib
 
     matplotlib.use("Agg")  # no display on servers; also keeps plotting out of any GUI event loop
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for point, group in group_by_point(rows, sweep_keys).items():
+    for point, group in group_by_point(reached_by_every_seed(rows, sweep_keys), sweep_keys).items():
         steps, means, stds = eval_curve(group)
         n_seeds = len({r["seed"] for r in group})
         over = f"mean +- std over {n_seeds} seeds" if n_seeds != 1 else "1 seed"

@@ -343,6 +343,39 @@ def test_a_cell_made_in_seed_parts_equals_the_cell_made_at_once(tmp_path, capsys
     assert "was made in one run, not in seed parts" in capsys.readouterr().out
 
 
+def test_a_seed_part_stopped_short_is_compared_at_the_step_every_seed_reached(tmp_path):
+    """Seeds 0-1 stopped at step 200 of 300 (a budget), seed 2 ran to 300: the summary, the report's rows and
+    the status stop at 200 with all three seeds; only seed 2 counts as held at 300."""
+    whole = tmp_path / "table1" / "navigation-sparse-cpig"
+    parts = {
+        "seeds_0-1": [(s, seed, s / 100 + seed, 0) for s in (100, 200) for seed in (0, 1)],
+        "seeds_2-2": [(s, 2, 10.0 * s / 100, 0) for s in (100, 200, 300)],
+    }
+    for name, rows in parts.items():
+        seeds = sorted({r[1] for r in rows})
+        write_metrics(whole / name, rows)
+        config = {"config": {"seed": seeds[0], "n_seeds": len(seeds)}, "sweep": {}, "seeds": seeds}
+        (whole / name / "config.json").write_text(json.dumps({**config, "runs": [], "command": []}))
+        (whole / name / "cell.json").write_text(
+            json.dumps({"device": "cpu (cpu)", "platform": "cpu", "device_kind": "cpu", "sessions": []})
+        )
+        reproduce.merge_part(
+            reproduce.Cell(
+                "table1", "navigation", "cpig", "sparse", 300, whole / name, whole=whole, first_seed=seeds[0]
+            ),
+            reproduce.SCALES["paper"],
+        )
+    (point,) = json.loads((whole / "summary.json").read_text())["points"]
+    assert point["seeds"] == [0, 1, 2] and point["final_step"] == 200
+    assert point["final_eval_return_mean"] == pytest.approx((2 + 3 + 20) / 3)
+    assert max(r["step"] for r in rr.read_cell(whole)) == 200
+    assert len(rr.read_cell(whole, every_step=True)) == 7  # the part's last row stays in metrics.csv
+    assert rr.last_stat(rr.read_cell(whole), "eval_return").n_seeds == 3
+    status = json.loads((whole / "cell.json").read_text())["status"]
+    assert status == "3 of 5 seeds; seed(s) 0, 1 stopped at step 200 of 300"
+    assert reproduce.merged_seeds(whole, 300) == {2} and reproduce.merged_seeds(whole, 200) == {0, 1, 2}
+
+
 def test_a_seed_part_with_other_settings_is_not_merged(tmp_path):
     whole = tmp_path / "table1" / "navigation-sparse-cpig"
     for name, lr, seed in (("seeds_0-0", 0.1, 0), ("seeds_1-1", 0.2, 1)):
