@@ -830,10 +830,13 @@ def memory_rows(n_seeds, transitions, smoke):
         trainer = make_trainer(config, env)
         computed = trainer.buffer_bytes_per_seed * n_seeds
         dev = jax.devices()[0]
-        state = trainer.init_batch(
-            seed_keys(list(range(n_seeds))), stack_hparams([make_hparams(config)] * n_seeds)
-        )
-        jax.block_until_ready(state)
+        if dev.memory_stats() is not None:  # a device that reports no memory (CPU) has no peak to measure
+            state = trainer.init_batch(
+                seed_keys(list(range(n_seeds))), stack_hparams([make_hparams(config)] * n_seeds)
+            )
+            jax.block_until_ready(state)
+            del state
+            gc.collect()
         stats = dev.memory_stats() or {}
         peak = stats.get("peak_bytes_in_use")
         limit = stats.get("bytes_limit")
@@ -852,8 +855,6 @@ def memory_rows(n_seeds, transitions, smoke):
                 "limit_bytes": limit,
             }
         )
-        del state
-        gc.collect()
     return rows
 
 
