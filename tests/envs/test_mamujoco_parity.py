@@ -325,14 +325,28 @@ def test_default_env_dynamics_match_mujoco_c_stepping_of_the_asset_solver(name, 
     check_dynamics(e, step_fn(name), qpos_tol, qvel_tol, horizon)
 
 
-@pytest.mark.parametrize("name,qpos_tol,qvel_tol,horizon", DYNAMICS)
-def test_asset_solver_option_dynamics_match_mujoco_c_stepping(name, qpos_tol, qvel_tol, horizon):
+@pytest.mark.parametrize("name", [d[0] for d in DYNAMICS])
+def test_asset_solver_option_builds_the_assets_own_solver(name):
     e = asset_env(name)
     reference = asset_model(e).opt
     assert (e.mj_model.opt.iterations, e.mj_model.opt.ls_iterations) == (
         reference.iterations,
         reference.ls_iterations,
     )
+    capped = env(name).mj_model.opt  # the default env's caps: below the asset's in one setting or both
+    assert capped.iterations <= reference.iterations and capped.ls_iterations < reference.ls_iterations
+
+
+# The option's dynamics on one model, Hopper: floor contacts for the solver to resolve, and the asset's
+# 100 / 50 iterations against the default 4 / 2 (Humanoid's asset sets 8 iterations itself; Reacher's only
+# constraint is a joint limit). The MJX step is compiled again for every solver setting (8-21 s per model
+# on CPU), and the other models' asset-solver steps add little to the default env's test above.
+ASSET_DYNAMICS = [d for d in DYNAMICS if d[0] == "hopper_3x1"]
+
+
+@pytest.mark.parametrize("name,qpos_tol,qvel_tol,horizon", ASSET_DYNAMICS)
+def test_asset_solver_option_dynamics_match_mujoco_c_stepping(name, qpos_tol, qvel_tol, horizon):
+    e = asset_env(name)
     check_dynamics(e, jax.jit(e.step_state), qpos_tol, qvel_tol, horizon)
 
 
