@@ -21,7 +21,9 @@ A cell can be made in seed parts, one command each (seeds are independent: each 
 S..S+N-1 into `<cell>/seeds_S-E/` and, once it is done, merges them into the cell (metrics.csv with every
 part's rows, summary.json and curve.png over all of them, config.json, cell.json with each part's
 session); the part folder keeps its own config.json, summary.json and log.txt. A part whose seeds the cell
-already holds is skipped; parts must share every setting but the seeds (else the merge refuses).
+already holds is skipped; parts must share every setting but the seeds (else the merge refuses). A cell
+whose parts reached different steps is summarised, reported and plotted up to the last step all its seeds
+reached (`outputs.reached_by_every_seed`); a seed short of the cell's steps does not count as held.
 
 When the cells are done (or with --report-only), the table's markdown (experiments/reproduce_report.py) is
 printed, written to `<out>/<table>.md` with one figure per task in `<out>/<table>/`, and, for the default
@@ -408,6 +410,13 @@ def merge_part(part: Cell, scale: Scale) -> None:
             raise SystemExit(
                 f"{src}: cannot merge into {whole}: the part differs from the cell in {', '.join(differ)}; "
                 "move one of them away"
+            )
+        split = [q["seeds"] for q in whole_config.get("parts", []) if 0 < len(set(q["seeds"]) & new_seeds)]
+        split = [q for q in split if not set(q) <= new_seeds]
+        if split:  # its other seeds' rows would stay without the part that made them
+            raise SystemExit(
+                f"{src}: cannot merge into {whole}: it reruns part of the seeds of the part(s) "
+                f"{', '.join(f'{q[0]}-{q[-1]}' for q in split)}; rerun all of a part's seeds"
             )
         rows = [r for r in old_rows if r["seed"] not in new_seeds] + rows
         parts = [q for q in whole_config.get("parts", []) if not set(q["seeds"]) & new_seeds]

@@ -374,6 +374,13 @@ def test_a_seed_part_stopped_short_is_compared_at_the_step_every_seed_reached(tm
     status = json.loads((whole / "cell.json").read_text())["status"]
     assert status == "3 of 5 seeds; seed(s) 0, 1 stopped at step 200 of 300"
     assert reproduce.merged_seeds(whole, 300) == {2} and reproduce.merged_seeds(whole, 200) == {0, 1, 2}
+    # seed 0 alone again: seed 1's rows would stay without the part that made them
+    write_metrics(whole / "seeds_0-0", [(s, 0, 1.0, 0) for s in (100, 200, 300)])
+    config = {"config": {"seed": 0, "n_seeds": 1}, "sweep": {}, "seeds": [0], "runs": [], "command": []}
+    (whole / "seeds_0-0" / "config.json").write_text(json.dumps(config))
+    rerun = reproduce.Cell("table1", "navigation", "cpig", "sparse", 300, whole / "seeds_0-0", whole=whole)
+    with pytest.raises(SystemExit, match="reruns part of the seeds of the part"):
+        reproduce.merge_part(rerun, reproduce.SCALES["paper"])
 
 
 def test_a_seed_part_with_other_settings_is_not_merged(tmp_path):
