@@ -5,7 +5,7 @@
   init           compile and run time of the on-policy init program with either orthogonal init
   time           in one program: the paper's Table II timings, env overhead, end to end, memory, scaling
   train          ms per training iteration and env steps/s, per algorithm and seed count
-  census-chunk   kernel census of one training iteration, by part (ops in each part's compiled HLO)
+  census-chunk   kernel census of one training iteration, by part and by loop of the compiled chunk
   census-update  kernel census of one learner update (ops in the compiled HLO of `algo.update`)
 
 Every subcommand prints one markdown report, a header (date, machine, jax devices, load average before the
@@ -1204,6 +1204,75 @@ def run_census_update(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+# What a loop body launches: its own top-level instructions (fused computations are separate computations,
+# so a copy or transpose counted here is one XLA did not fuse: a kernel of its own on a GPU).
+LOOP_OPS = ("fusion", "dot", "copy", "transpose", "custom-call")
+_LOOP_OP = re.compile(
+    r"^\s*(?:ROOT )?%[^\s=]+ = .*?"
+    r"\b(fusion|dot|convolution|copy|transpose|custom-call|while|call|conditional)\("
+)
+
+
+def hlo_computations(hlo_text: str) -> tuple[dict[str, list[str]], str]:
+    """(computation name `%name` -> its instruction lines, the entry computation's name) of a compiled
+    module's text."""
+    comps: dict[str, list[str]] = {}
+    entry, lines = "", None
+    for line in hlo_text.splitlines():
+        if line and not line[0].isspace() and line.rstrip().endswith("{"):
+            words = line.split()
+            name = words[1] if words[0] == "ENTRY" else words[0]
+            entry = name if words[0] == "ENTRY" else entry
+            lines = comps.setdefault(name, [])
+        elif lines is not None and line.startswith("  "):
+            lines.append(line)
+    return comps, entry
+
+
+def loop_census(hlo_text: str) -> list[dict]:
+    """Per `while` loop of a compiled program, nested loops below their parent ("1", "1.1", ...): its trip
+    count (XLA's `known_trip_count`, None if not known) and the LOOP_OPS its body launches per trip, the
+    nested loops' bodies left out. The entry computation comes first as loop "-" (once per call). A `call`
+    (the CPU backend wraps some loops in one) counts as its callee's code in place; a `conditional` counts
+    every branch, an upper bound of one pass."""
+    comps, entry = hlo_computations(hlo_text)
+    rows: list[dict] = []
+
+    def scan(comp: str, counts: dict[str, int], children: list) -> None:
+        for line in comps[comp]:
+            m = _LOOP_OP.match(line)
+            if not m:
+                continue
+            op = "dot" if m.group(1) == "convolution" else m.group(1)
+            if op == "while":
+                body = re.search(r"body=(%[^\s,]+)", line).group(1)
+                n = re.search(r'known_trip_count"?[:=]\{"n":"(\d+)"', line)
+                children.append((body, int(n.group(1)) if n else None))
+            elif op == "call":
+                scan(re.search(r"to_apply=(%[^\s,]+)", line).group(1), counts, children)
+            elif op == "conditional":
+                branches = re.search(r"branch_computations=\{([^}]*)\}", line)
+                names = (
+                    branches.group(1).split(", ")
+                    if branches
+                    else re.findall(r"(?:true|false)_computation=(%[^\s,]+)", line)
+                )
+                for name in names:
+                    scan(name.strip(), counts, children)
+            else:
+                counts[op] += 1
+
+    def visit(comp: str, label: str, trips: int | None) -> None:
+        counts, children = dict.fromkeys(LOOP_OPS, 0), []
+        scan(comp, counts, children)
+        rows.append({"loop": label, "trips": trips, **counts})
+        for i, (body, n) in enumerate(children, 1):
+            visit(body, f"{label}.{i}" if label != "-" else str(i), n)
+
+    visit(entry, "-", None)
+    return rows
+
+
 def compiled_ops(fn, *args) -> dict[str, int]:
     return count_ops(jax.jit(fn).lower(*args).compile().as_text())
 
@@ -1265,6 +1334,18 @@ def chunk_census(env_name: str, algo_name: str, n_seeds: int) -> tuple[dict[str,
     return counts, config.updates_per_step
 
 
+def chunk_loops(env_name: str, algo_name: str, n_seeds: int) -> list[dict]:
+    """`loop_census` of the learning chunk as training compiles it (`Trainer.train_chunk_batch`, the state
+    donated), at chunk_census's config and seeds."""
+    config = paper_config(env_name, "sparse", algo=algo_name)
+    env = envs.make(config.env, config.reward, **config.env_kwargs)
+    trainer = make_trainer(config, env)
+    keys = jax.random.split(jax.random.key(0), n_seeds)
+    hp = jax.vmap(lambda _: make_hparams(config))(keys)
+    state = jax.eval_shape(run_vmap(trainer.init), keys, hp)
+    return loop_census(trainer.train_chunk_batch.lower(state, True).compile().as_text())
+
+
 def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     """Kernel census of one training iteration, by part: ops in the compiled HLO of each part of the chunk.
 
@@ -1284,8 +1365,10 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     the update (the body of its scan over `updates_per_step` updates). So `outside update` = iteration -
     update is what an iteration launches besides its updates (parts fused across their boundaries by XLA,
     so not the sum of the parts), and `per iteration` = outside update + updates_per_step x update is the
-    kernel count one iteration launches. Each env's paper config for the algorithm, as
-    `python -m cpig_jax.run --env ENV --algo ALGO` gives it (sparse reward)."""
+    kernel count one iteration launches. A second table reads the learning chunk as training compiles it
+    (`chunk_loops`, `loop_census`): per loop, what its body launches per trip, unfused copies and transposes
+    included. Each env's paper config for the algorithm, as `python -m cpig_jax.run --env ENV --algo ALGO`
+    gives it (sparse reward)."""
     off_policy_only("census-chunk", args.algos)
     rows = []
     lines = [
@@ -1305,8 +1388,26 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
                 row = f"| {env_name} | {algo_name} | {part} | {c['fusion']} | {c['dot']} | {c['custom-call']}"
                 lines.append(f"{row} | {c['while']} | {c['gather']} |")
                 print(lines[-1], file=sys.stderr, flush=True)
+    loops = [
+        "The learning chunk as training compiles it: per loop (nested loops below their parent; `-`: the "
+        "chunk's own code, once per chunk), its trips per chunk's pass and what its body launches per trip, "
+        "nested loops aside (copies and transposes: ones XLA left unfused).",
+        "",
+        "| env | algo | loop | trips | " + " | ".join(LOOP_OPS) + " |",
+        "|---|---|---|---:|" + "---:|" * len(LOOP_OPS),
+    ]
+    for env_name in args.envs:
+        for algo_name in args.algos:
+            with threefry_lowering(args.threefry_lowering):
+                program = chunk_loops(env_name, algo_name, args.seeds)
+            for r in program:
+                rows.append({"env": env_name, "algo": algo_name, "part": f"loop {r['loop']}", **r})
+                trips = "-" if r["trips"] is None else str(r["trips"])
+                values = " | ".join(str(r[k]) for k in LOOP_OPS)
+                loops.append(f"| {env_name} | {algo_name} | {r['loop']} | {trips} | {values} |")
+                print(loops[-1], file=sys.stderr, flush=True)
     backend = f"backend: {jax.default_backend()}, threefry lowered as on {args.threefry_lowering}"
-    report(args, f"{backend}, {args.seeds} seeds vmapped\n\n" + "\n".join(lines))
+    report(args, f"{backend}, {args.seeds} seeds vmapped\n\n" + "\n".join(lines) + "\n\n" + "\n".join(loops))
     return rows
 
 

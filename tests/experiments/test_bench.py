@@ -146,6 +146,70 @@ def test_count_ops_finds_ops_whose_result_type_is_a_long_tuple():
     assert (counts["fusion"], counts["while"], counts["dot"], counts["gather"]) == (2, 1, 1, 0)
 
 
+def test_loop_census_counts_each_loop_body_apart_nested_ones_below_their_parent():
+    """Hand-made HLO: an entry with one fusion and an outer loop (4 trips) whose body has a dot, an unfused
+    copy, a two-branch conditional (one fusion each: both count) and an inner loop (trip count unknown)
+    whose body has two fusions and a transpose; a fused computation's own copy is not a launch."""
+    from experiments import bench
+
+    hlo = """%fused_computation (p: f32[2]) -> f32[2] {
+  %p = f32[2]{0} parameter(0)
+  ROOT %copy.9 = f32[2]{0} copy(%p)
+}
+
+%branch_0 (p: f32[2]) -> f32[2] {
+  ROOT %f.10 = f32[2]{0} fusion(%p), kind=kLoop, calls=%fused_computation
+}
+
+%branch_1 (p: f32[2]) -> f32[2] {
+  ROOT %f.11 = f32[2]{0} fusion(%p), kind=kLoop, calls=%fused_computation
+}
+
+%inner (t: (s32[], f32[2])) -> (s32[], f32[2]) {
+  %f.1 = f32[2]{0} fusion(%x), kind=kLoop, calls=%fused_computation
+  %f.2 = f32[2]{0} fusion(%f.1), kind=kLoop, calls=%fused_computation
+  ROOT %transpose.3 = f32[2]{0} transpose(%f.2), dimensions={0}
+}
+
+%outer (t: (s32[], f32[2])) -> (s32[], f32[2]) {
+  %dot.4 = f32[2,2]{1,0} dot(%a, %b), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+  %copy.5 = f32[2]{0} copy(%y)
+  %conditional.12 = f32[2]{0} conditional(%i, %y, %y), branch_computations={%branch_0, %branch_1}
+  ROOT %while.6 = (s32[], f32[2]{0}, /*index=2*/f32[2]{0}) while(%t), condition=%c, body=%inner
+}
+
+ENTRY %main.1 (p: f32[2]) -> f32[2] {
+  %fusion.7 = f32[2]{0} fusion(%p), kind=kLoop, calls=%fused_computation
+  ROOT %while.8 = (s32[], f32[2]{0}) while(%t), condition=%c, body=%outer, backend_config={"known_trip_count":{"n":"4"}}
+}"""  # noqa: E501
+    rows = {r["loop"]: r for r in bench.loop_census(hlo)}
+    assert list(rows) == ["-", "1", "1.1"]
+    zeros = dict.fromkeys(bench.LOOP_OPS, 0)
+    assert rows["-"] == {**zeros, "loop": "-", "trips": None, "fusion": 1}
+    assert rows["1"] == {**zeros, "loop": "1", "trips": 4, "dot": 1, "copy": 1, "fusion": 2}
+    assert rows["1.1"] == {**zeros, "loop": "1.1", "trips": None, "fusion": 2, "transpose": 1}
+
+
+def test_loop_census_of_a_compiled_scan_in_a_scan_finds_both_loops_and_their_trips():
+    import jax
+    import jax.numpy as jnp
+
+    from experiments import bench
+
+    def f(x):
+        def inner(c, _):
+            return jnp.tanh(c @ c), None
+
+        def outer(c, _):
+            return jax.lax.scan(inner, c, None, length=3)[0] * 2.0, None
+
+        return jax.lax.scan(outer, x, None, length=5)[0]
+
+    rows = bench.loop_census(jax.jit(f).lower(jnp.ones((4, 4))).compile().as_text())
+    assert [(r["loop"], r["trips"]) for r in rows] == [("-", None), ("1", 5), ("1.1", 3)]
+    assert rows[2]["dot"] + rows[2]["fusion"] >= 1  # the matmul and tanh launch inside the inner body
+
+
 def test_dot_flops_counts_matmuls_worked_out_by_hand_by_network_and_pass():
     """x [8,3] -> Dense(4) -> tanh -> Dense(5), its grad w.r.t. the parameters, inside a scan of 3:
     forward 2*8*3*4 + 2*8*4*5 = 512 FLOPs, backward (dW2 = h^T g, dh = g W2^T, dW1 = x^T dh; no dx)
