@@ -411,8 +411,11 @@ def merge_part(part: Cell, scale: Scale) -> None:
                 f"{src}: cannot merge into {whole}: the part differs from the cell in {', '.join(differ)}; "
                 "move one of them away"
             )
-        split = [q["seeds"] for q in whole_config.get("parts", []) if 0 < len(set(q["seeds"]) & new_seeds)]
-        split = [q for q in split if not set(q) <= new_seeds]
+        split = [
+            q["seeds"]
+            for q in whole_config.get("parts", [])
+            if set(q["seeds"]) & new_seeds and not set(q["seeds"]) <= new_seeds
+        ]
         if split:  # its other seeds' rows would stay without the part that made them
             raise SystemExit(
                 f"{src}: cannot merge into {whole}: it reruns part of the seeds of the part(s) "
