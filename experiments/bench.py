@@ -1205,7 +1205,8 @@ def run_census_update(args: argparse.Namespace) -> list[dict]:
 
 
 # What a loop body launches: its own top-level instructions (fused computations are separate computations,
-# so a copy or transpose counted here is one XLA did not fuse: a kernel of its own on a GPU).
+# so a copy or transpose counted here is one XLA left unfused in this backend's program; whether another
+# backend keeps it needs that backend's compiled text).
 LOOP_OPS = ("fusion", "dot", "copy", "transpose", "custom-call")
 _LOOP_OP = re.compile(
     r"^\s*(?:ROOT )?%[^\s=]+ = .*?"
