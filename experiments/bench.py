@@ -33,6 +33,7 @@ import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -1278,18 +1279,33 @@ def compiled_ops(fn, *args) -> dict[str, int]:
     return count_ops(jax.jit(fn).lower(*args).compile().as_text())
 
 
-def chunk_census(env_name: str, algo_name: str, n_seeds: int) -> tuple[dict[str, dict[str, int]], int]:
-    """Op counts of every part of one iteration of `env_name` x `algo_name` (off-policy algorithms), and
-    the iteration's number of updates."""
-    from cpig_jax.core.types import Transition
+@dataclasses.dataclass(frozen=True)
+class CensusSetup:
+    """What both chunk censuses read: an env's paper config for an algorithm (sparse reward), its trainer,
+    the seeds' keys and the seed-vmapped TrainState's shapes."""
 
+    config: Config
+    trainer: Any
+    keys: jax.Array
+    state: Any
+
+
+def census_setup(env_name: str, algo_name: str, n_seeds: int) -> CensusSetup:
     config = paper_config(env_name, "sparse", algo=algo_name)
     env = envs.make(config.env, config.reward, **config.env_kwargs)
     trainer = make_trainer(config, env)
-    algo, algo_acting, buffer, trainer_iteration = trainer.parts
     keys = jax.random.split(jax.random.key(0), n_seeds)
     hp = jax.vmap(lambda _: make_hparams(config))(keys)
-    state = jax.eval_shape(run_vmap(trainer.init), keys, hp)
+    return CensusSetup(config, trainer, keys, jax.eval_shape(run_vmap(trainer.init), keys, hp))
+
+
+def chunk_census(setup: CensusSetup) -> tuple[dict[str, dict[str, int]], int]:
+    """Op counts of every part of one iteration of the setup's env x algorithm (off-policy algorithms), and
+    the iteration's number of updates."""
+    from cpig_jax.core.types import Transition
+
+    config, trainer, keys, state = setup.config, setup.trainer, setup.keys, setup.state
+    algo, algo_acting, buffer, trainer_iteration = trainer.parts
     vm = run_vmap  # over the seeds, as the trainer
     key = jax.eval_shape(lambda: keys)
     act = lambda s, k: vm(lambda s, k: algo_acting.act(s.learner, s.rollout, k, s.hparams, True))(s, k)
@@ -1335,16 +1351,10 @@ def chunk_census(env_name: str, algo_name: str, n_seeds: int) -> tuple[dict[str,
     return counts, config.updates_per_step
 
 
-def chunk_loops(env_name: str, algo_name: str, n_seeds: int) -> list[dict]:
+def chunk_loops(setup: CensusSetup) -> list[dict]:
     """`loop_census` of the learning chunk as training compiles it (`Trainer.train_chunk_batch`, the state
-    donated), at chunk_census's config and seeds."""
-    config = paper_config(env_name, "sparse", algo=algo_name)
-    env = envs.make(config.env, config.reward, **config.env_kwargs)
-    trainer = make_trainer(config, env)
-    keys = jax.random.split(jax.random.key(0), n_seeds)
-    hp = jax.vmap(lambda _: make_hparams(config))(keys)
-    state = jax.eval_shape(run_vmap(trainer.init), keys, hp)
-    return loop_census(trainer.train_chunk_batch.lower(state, True).compile().as_text())
+    donated), at the setup's config and seeds."""
+    return loop_census(setup.trainer.train_chunk_batch.lower(setup.state, True).compile().as_text())
 
 
 def run_census_chunk(args: argparse.Namespace) -> list[dict]:
@@ -1376,19 +1386,6 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
         "| env | algo | part | fusions | dots | custom calls | loops | gathers |",
         "|---|---|---|---:|---:|---:|---:|---:|",
     ]
-    for env_name in args.envs:
-        for algo_name in args.algos:
-            with threefry_lowering(args.threefry_lowering):
-                counts, n = chunk_census(env_name, algo_name, args.seeds)
-            update = counts["update"]
-            outside = {k: counts["iteration"][k] - update[k] for k in update}
-            per_iteration = {k: outside[k] + n * update[k] for k in update}
-            derived = [("outside update", outside), (f"per iteration ({n} updates)", per_iteration)]
-            for part, c in [*counts.items(), *derived]:
-                rows.append({"env": env_name, "algo": algo_name, "part": part, **c})
-                row = f"| {env_name} | {algo_name} | {part} | {c['fusion']} | {c['dot']} | {c['custom-call']}"
-                lines.append(f"{row} | {c['while']} | {c['gather']} |")
-                print(lines[-1], file=sys.stderr, flush=True)
     loops = [
         "The learning chunk as training compiles it: per loop (nested loops below their parent; `-`: the "
         "chunk's own code, once per chunk), its trips per chunk's pass and what its body launches per trip, "
@@ -1400,7 +1397,17 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     for env_name in args.envs:
         for algo_name in args.algos:
             with threefry_lowering(args.threefry_lowering):
-                program = chunk_loops(env_name, algo_name, args.seeds)
+                setup = census_setup(env_name, algo_name, args.seeds)
+                (counts, n), program = chunk_census(setup), chunk_loops(setup)
+            update = counts["update"]
+            outside = {k: counts["iteration"][k] - update[k] for k in update}
+            per_iteration = {k: outside[k] + n * update[k] for k in update}
+            derived = [("outside update", outside), (f"per iteration ({n} updates)", per_iteration)]
+            for part, c in [*counts.items(), *derived]:
+                rows.append({"env": env_name, "algo": algo_name, "part": part, **c})
+                row = f"| {env_name} | {algo_name} | {part} | {c['fusion']} | {c['dot']} | {c['custom-call']}"
+                lines.append(f"{row} | {c['while']} | {c['gather']} |")
+                print(lines[-1], file=sys.stderr, flush=True)
             for r in program:
                 rows.append({"env": env_name, "algo": algo_name, "part": f"loop {r['loop']}", **r})
                 trips = "-" if r["trips"] is None else str(r["trips"])
