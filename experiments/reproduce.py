@@ -337,19 +337,21 @@ def part_dir(whole: Path, first_seed: int, n_seeds: int) -> Path:
     return whole / f"seeds_{first_seed}-{first_seed + n_seeds - 1}"
 
 
+def seeds_reached(rows: list[dict]) -> dict[int, int]:
+    """seed -> the last step it reached in every sweep point of `rows` (0 where a point lacks it)."""
+    from cpig_jax.runs import outputs
+
+    points = [
+        outputs.last_step_by_seed(g) for g in outputs.group_by_point(rows, rr.sweep_keys_of(rows)).values()
+    ]
+    return {seed: min(p.get(seed, 0) for p in points) for seed in sorted({s for p in points for s in p})}
+
+
 def merged_seeds(whole: Path, steps: int) -> set[int]:
     """The seeds a cell holds at `steps` or more, in every sweep point (its metrics.csv: a part stopped short
     leaves its seeds out, the other parts' seeds stay in)."""
-    from cpig_jax.runs import outputs
-
     rows = rr.read_cell(whole, every_step=True)
-    if rows is None:
-        return set()
-    done = [
-        {seed for seed, last in outputs.last_step_by_seed(group).items() if last >= steps}
-        for group in outputs.group_by_point(rows, rr.sweep_keys_of(rows)).values()
-    ]
-    return set.intersection(*done)
+    return set() if rows is None else {seed for seed, last in seeds_reached(rows).items() if last >= steps}
 
 
 def plan_part(cell: Cell, scale: Scale, args: argparse.Namespace) -> Cell:
@@ -451,12 +453,7 @@ def merge_part(part: Cell, scale: Scale) -> None:
         for q, d in zip(parts, part_dirs, strict=True)
     )
     (whole / "log.txt").write_text(f"This cell was made in seed parts; each part's log:\n{logs}\n")
-    short = {
-        seed: last
-        for group in outputs.group_by_point(rows, sweep_keys).values()
-        for seed, last in outputs.last_step_by_seed(group).items()
-        if last < part.steps
-    }
+    short = {seed: last for seed, last in seeds_reached(rows).items() if last < part.steps}
     write_whole_cell_json(part, scale, part_dirs, seeds, short)
     for name in ("metrics.csv", "curve.png"):
         (src / name).unlink(missing_ok=True)
