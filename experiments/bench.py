@@ -518,6 +518,7 @@ class Timing:
     ms_per_iter: float  # median wall time of one training iteration (all seeds together)
     env_steps_per_s: float  # env steps of all seeds per second
     compile_s: float  # first call of the learning chunk (compilation + one run)
+    eval_share: float = float("nan")  # the chunk's evaluation over the whole chunk's time (evaluation included)
 
 
 def available_algos() -> list[str]:
@@ -582,7 +583,13 @@ def time_training(config: Config, n_seeds: int, repeats: int, devices: int = 1) 
     iter_s = max(chunk_s - eval_s, 0.0) / vector_steps
     steps = config.n_envs * n_seeds
     return Timing(
-        config.env, config.algo, n_seeds, 1e3 * iter_s, steps / iter_s if iter_s else float("inf"), compile_s
+        config.env,
+        config.algo,
+        n_seeds,
+        1e3 * iter_s,
+        steps / iter_s if iter_s else float("inf"),
+        compile_s,
+        eval_s / chunk_s if chunk_s else float("nan"),
     )
 
 
@@ -609,7 +616,10 @@ def run_train(args: argparse.Namespace) -> list[Timing]:
     Timing: the jitted, seed-vmapped chunk (`Trainer.train_chunk_batch`, learning on, after a warm-up chunk
     that fills the buffer), compiled and run once before timing, `block_until_ready`, median of `--repeats`
     calls; the chunk's evaluation is timed on its own (jit(vmap(evaluate))) and subtracted, so the number is
-    the training iteration alone. --out appends the report to the file."""
+    the training iteration alone. The evaluation's share of the chunk (its time over the whole chunk's) is
+    the real run's when `--iters` x `--n-envs` is the run's `eval_every` (1,000 env steps on MPE, e.g.
+    `--iters 100 --n-envs 10`: one evaluation of `eval_episodes` episodes per chunk, as training runs it).
+    --out appends the report to the file."""
     algos = available_algos() if args.algos == "all" else csv(args.algos)
     seeds = ints(args.seeds)
     overrides = parse_set(args.set)
@@ -636,17 +646,22 @@ def run_train(args: argparse.Namespace) -> list[Timing]:
             rows.append(row)
             print(
                 f"{row.env:>14} {row.algo:>10} seeds={row.seeds}: {row.ms_per_iter:8.2f} ms/iter "
-                f"{row.env_steps_per_s:12,.0f} env steps/s (compile {row.compile_s:.1f}s)",
+                f"{row.env_steps_per_s:12,.0f} env steps/s (compile {row.compile_s:.1f}s, "
+                f"evaluation {100 * row.eval_share:.1f}% of the chunk)",
                 flush=True,
             )
     lines = [
-        "| env | algo | seeds | ms / iteration | env steps / s | compile + first chunk (s) |",
-        "|---|---|---:|---:|---:|---:|",
+        f"One chunk: {args.iters} iterations of {args.n_envs} env step(s) and {args.updates_per_step} "
+        f"update(s) each, then one evaluation.",
+        "",
+        "| env | algo | seeds | ms / iteration | env steps / s | evaluation share of the chunk "
+        "| compile + first chunk (s) |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r.env} | {r.algo} | {r.seeds} | {r.ms_per_iter:.2f} | {r.env_steps_per_s:,.0f} "
-            f"| {r.compile_s:.1f} |"
+            f"| {100 * r.eval_share:.1f}% | {r.compile_s:.1f} |"
         )
     args.append_out = True
     report(args, "\n".join(lines))

@@ -182,6 +182,32 @@ PRESETS: dict[str, Preset] = {
         ),
         sequential=True,
     ),
+    "chunk": Preset(
+        "the learning chunk on the card, one job after the other: the real loop's iteration and the "
+        "evaluation's share of its chunk at the defaults (bench.py train: CPIG on dense Navigation, 100 "
+        "iterations of 10 envs x 10 updates, then one 20-episode evaluation; 1 and 5 seeds), the kernel census "
+        "of the chunk as the card's compiler leaves it (bench.py census-chunk: CPIG and HATD3, 5 seeds), and a "
+        "profile of a 2-seed chunk (experiments/profile_chunk.py)",
+        (
+            Job(
+                "train",
+                (PY, "experiments/bench.py", "train", "--env", "navigation", "--algos", "cpig", "--seeds", "1,5",
+                 "--n-envs", "10", "--updates-per-step", "10", "--iters", "100", "--repeats", "3",
+                 "--out", "{out}/train.md"),
+            ),
+            Job(
+                "census",
+                (PY, "experiments/bench.py", "census-chunk", "--envs", "navigation", "--algos", "cpig,hatd3",
+                 "--seeds", "5", "--out", "{out}/census-chunk.md"),
+            ),
+            Job(
+                "profile",
+                (PY, "experiments/profile_chunk.py", "--env", "navigation", "--algo", "cpig", "--seeds", "2",
+                 "--n-envs", "10", "--updates-per-step", "10", "--iters", "20", "--top", "40"),
+            ),
+        ),
+        sequential=True,
+    ),
     "mjx-flags": Preset(
         "XLA GPU options against the MJX env step (bench.py envs-mjx: HalfCheetah 2x3, 1 and 10 envs; MJX's "
         "constraint solver is a data-dependent while loop, whose predicate the GPU reads back every "

@@ -62,7 +62,7 @@ def test_algos_replace_a_bench_jobs_methods_and_leave_jobs_without_the_option_al
 def test_presets_that_time_run_their_jobs_one_after_the_other():
     """A timing beside another job on the card measures both: the timing presets are sequential, also after
     their options are replaced."""
-    for name in ("speed", "speed-flags", "mjx-flags"):
+    for name in ("speed", "speed-flags", "chunk", "mjx-flags"):
         assert device_run.PRESETS[name].sequential, name
         assert device_run.with_options(device_run.PRESETS[name], {"--envs": "navigation"}).sequential, name
 
