@@ -518,7 +518,7 @@ class Timing:
     ms_per_iter: float  # median wall time of one training iteration (all seeds together)
     env_steps_per_s: float  # env steps of all seeds per second
     compile_s: float  # first call of the learning chunk (compilation + one run)
-    eval_share: float = float("nan")  # the chunk's evaluation over the whole chunk's time (evaluation included)
+    eval_share: float = float("nan")  # the chunk's evaluation over the whole chunk's time (it included)
 
 
 def available_algos() -> list[str]:

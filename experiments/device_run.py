@@ -185,15 +185,15 @@ PRESETS: dict[str, Preset] = {
     "chunk": Preset(
         "the learning chunk on the card, one job after the other: the real loop's iteration and the "
         "evaluation's share of its chunk at the defaults (bench.py train: CPIG on dense Navigation, 100 "
-        "iterations of 10 envs x 10 updates, then one 20-episode evaluation; 1 and 5 seeds), the kernel census "
-        "of the chunk as the card's compiler leaves it (bench.py census-chunk: CPIG and HATD3, 5 seeds), and a "
-        "profile of a 2-seed chunk (experiments/profile_chunk.py)",
+        "iterations of 10 envs x 10 updates, then one 20-episode evaluation; 1 and 5 seeds), the kernel "
+        "census of the chunk as the card's compiler leaves it (bench.py census-chunk: CPIG and HATD3, 5 "
+        "seeds), and a profile of a 2-seed chunk (experiments/profile_chunk.py)",
         (
             Job(
                 "train",
-                (PY, "experiments/bench.py", "train", "--env", "navigation", "--algos", "cpig", "--seeds", "1,5",
-                 "--n-envs", "10", "--updates-per-step", "10", "--iters", "100", "--repeats", "3",
-                 "--out", "{out}/train.md"),
+                (PY, "experiments/bench.py", "train", "--env", "navigation", "--algos", "cpig",
+                 "--seeds", "1,5", "--n-envs", "10", "--updates-per-step", "10", "--iters", "100",
+                 "--repeats", "3", "--out", "{out}/train.md"),
             ),
             Job(
                 "census",
