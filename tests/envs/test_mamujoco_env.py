@@ -237,12 +237,14 @@ SPARSE_BATCH, SPARSE_STEPS = 8, 10
 
 @functools.cache
 def sparse_rollout(name: str):
-    """jit(states, actions [T, B, ...], keys [T, B]) -> (rewards [T, B], final global states [T, B, D])."""
+    """jit(states, actions [T, B, ...], keys [T, B]) -> (rewards [T, B], final global states [T, B, D],
+    terminal [T, B], truncated [T, B], the step counters after each step [T, B]). One program per env
+    serves the sparse-reward and the termination tests (an MJX step compiles in 6-18 s on CPU)."""
     step = jax.vmap(env(name, "sparse").step)
 
     def body(states, xs):
         states, ts = step(states, *xs)
-        return states, (ts.reward, ts.final_global_state)
+        return states, (ts.reward, ts.final_global_state, ts.terminal, ts.truncated, states.step)
 
     return jax.jit(lambda states, actions, keys: jax.lax.scan(body, states, (actions, keys))[1])
 
@@ -273,7 +275,7 @@ def test_sparse_reward_is_a_function_of_the_reached_global_state_and_the_action(
     # x_init placed so that every rollout starts within 0.05 of the threshold, on either side of it
     states = sparse_start(name, -d + jnp.linspace(-0.05, 0.05, SPARSE_BATCH))
     actions, keys = sparse_inputs(e, seed=21)
-    rewards, final_gs = (np.asarray(x) for x in sparse_rollout(name)(states, actions, keys))
+    rewards, final_gs = (np.asarray(x) for x in sparse_rollout(name)(states, actions, keys)[:2])
     ctrl = np.asarray(jax.vmap(jax.vmap(e.ctrl_from_actions))(actions))
     ctrl_cost = e.ctrl_cost_weight * np.sum(np.square(ctrl), axis=-1)
     progressed = final_gs[..., -1] > d
@@ -295,7 +297,7 @@ def test_sparse_reward_and_global_state_see_x_init_where_the_dense_state_is_the_
     np.testing.assert_array_equal(sparse_gs[:, :-1], dense_gs)
     assert np.all(sparse_gs[far, -1] > d) and np.all(sparse_gs[~far, -1] < d)
     actions, keys = sparse_inputs(e, seed=23, same_for_all=True)
-    rewards, final_gs = (np.asarray(x) for x in sparse_rollout(name)(states, actions, keys))
+    rewards, final_gs = (np.asarray(x) for x in sparse_rollout(name)(states, actions, keys)[:2])
     np.testing.assert_allclose(rewards[0, far] - rewards[0, ~far], 1.0, atol=1e-6)
     np.testing.assert_array_equal(final_gs[0, far, :-1], final_gs[0, ~far, :-1])
     np.testing.assert_allclose(final_gs[0, far, -1] - final_gs[0, ~far, -1], 1.0, atol=1e-5)
@@ -325,62 +327,74 @@ def test_sparse_global_state_is_the_dense_one_then_x_minus_x_init(name):
     np.testing.assert_array_equal(e.obs_index, env(name).obs_index)  # agent observations unchanged
 
 
-def placed_hopper(e, z=None, angle=None, x_velocity=0.0):
-    qpos = np.array(e.mj_model.qpos0, np.float32)
-    if z is not None:
-        qpos[1] = z
-    if angle is not None:
-        qpos[2] = angle
-    qvel = np.zeros(e.mj_model.nv, np.float32)
-    qvel[0] = x_velocity
-    return jitted("hopper_3x1", "dense", "state_from")(qpos, qvel)
+def placed_states(name: str, placements) -> tuple:
+    """SPARSE_BATCH sparse-reward states at qpos0 and zero velocity, state i changed by `placements[i]`
+    (qpos index -> value, or ("qvel", index) -> value), the states past the list as its last; x_init = the
+    root x."""
+    e = env(name, "sparse")
+    qpos = np.tile(np.asarray(e.mj_model.qpos0, np.float32), (SPARSE_BATCH, 1))
+    qvel = np.zeros((SPARSE_BATCH, e.mj_model.nv), np.float32)
+    for i in range(SPARSE_BATCH):
+        for where, value in placements[min(i, len(placements) - 1)].items():
+            if isinstance(where, tuple):
+                qvel[i, where[1]] = value
+            else:
+                qpos[i, where] = value
+    return jitted(name, "sparse", "state_from", True)(qpos, qvel)
+
+
+def first_step(name: str, states, action: float):
+    """One step of every state with the same action on every agent, through the sparse rollout's program
+    (its first step of SPARSE_STEPS): reward, progress reached (x - x_init), terminal, truncated, step
+    counter after it, each [B]."""
+    e = env(name, "sparse")
+    # float32, not a weak type: the same program as the sparse-reward tests' random actions
+    actions = jnp.full((SPARSE_STEPS, SPARSE_BATCH, e.n_agents, e.act_dim), action, jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(3), SPARSE_STEPS * SPARSE_BATCH)
+    rewards, final_gs, terminal, truncated, steps = sparse_rollout(name)(
+        states, actions, keys.reshape(SPARSE_STEPS, SPARSE_BATCH, -1)
+    )
+    return (np.asarray(x)[0] for x in (rewards, final_gs[..., -1], terminal, truncated, steps))
 
 
 def test_hopper_terminates_when_unhealthy():
-    e = env("hopper_3x1")
-    step = jitted("hopper_3x1", "dense", "step")
-    actions = jnp.full((3, 1), 0.5)
-    key = jax.random.PRNGKey(3)
-    # healthy: forward velocity + 1 - 1e-3 sum a^2, episode goes on
-    state = placed_hopper(e)
-    next_state, ts = step(state, actions, key)
-    assert not bool(ts.terminal) and int(next_state.step) == 1
-    velocity = (float(ts.info["x_position"]) - float(state.data.qpos[0])) / 0.008
-    assert math.isclose(float(ts.reward), velocity + 1.0 - 1e-3 * 3 * 0.25, rel_tol=1e-4, abs_tol=1e-4)
-    # unhealthy z (<= 0.7), angle (|.| >= 0.2), state beyond 100: terminal, no healthy reward, auto-reset
-    for unhealthy in (
-        placed_hopper(e, z=0.6),
-        placed_hopper(e, angle=0.3),
-        placed_hopper(e, x_velocity=150.0),
-    ):
-        next_state, ts = step(unhealthy, actions, key)
-        assert bool(ts.terminal) and not bool(ts.truncated) and int(next_state.step) == 0
-        velocity = (float(ts.info["x_position"]) - float(unhealthy.data.qpos[0])) / 0.008
-        assert math.isclose(float(ts.reward), velocity - 1e-3 * 3 * 0.25, rel_tol=1e-4, abs_tol=1e-3)
-
-
-def placed_humanoid(e, z, lying=False):
-    qpos = np.array(e.mj_model.qpos0, np.float32)
-    qpos[2] = z
-    if lying:  # rotated 90 degrees about y: the feet (the only colliding geoms) stay clear of the floor
-        qpos[3:7] = [math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]
-    return jitted("humanoid_17x1", "dense", "state_from")(qpos, np.zeros(e.mj_model.nv, np.float32))
+    """Healthy: the episode goes on. Unhealthy z (<= 0.7), angle (|.| >= 0.2) or a state entry beyond 100:
+    terminal (not truncated), auto-reset, and no healthy reward (`is_healthy`, which gates the dense
+    reward's healthy term; the dense reward's terms on healthy steps are Gymnasium's,
+    tests/envs/test_mamujoco_parity.py). One step of the sparse rollout's program: a dense step would
+    compile the whole MJX step again for this alone."""
+    e = env("hopper_3x1", "sparse")
+    assert e.terminate_when_unhealthy and e.healthy_reward == 1.0
+    # healthy, z 0.6, angle 0.3, x velocity 150, then healthy again
+    states = placed_states("hopper_3x1", [{}, {1: 0.6}, {2: 0.3}, {("qvel", 0): 150.0}, {}])
+    unhealthy = np.isin(np.arange(SPARSE_BATCH), [1, 2, 3])
+    healthy_now = np.asarray(jax.vmap(e.is_healthy)(states.data))
+    np.testing.assert_array_equal(healthy_now, ~unhealthy)
+    rewards, progress, terminal, truncated, steps = first_step("hopper_3x1", states, 0.5)
+    np.testing.assert_array_equal(terminal, unhealthy)
+    assert not truncated.any()
+    np.testing.assert_array_equal(steps, np.where(unhealthy, 0, 1))
+    # sparse: +1 past forward_distance from x_init (the root x at placement; only the 150 m/s state gets
+    # there), minus ctrl_cost; no healthy reward either way
+    progressed = progress > e.forward_distance
+    np.testing.assert_array_equal(progressed, np.arange(SPARSE_BATCH) == 3)
+    np.testing.assert_allclose(rewards, progressed - 1e-3 * 3 * 0.25, rtol=0, atol=1e-6)
 
 
 def test_humanoid_terminates_when_torso_z_leaves_1_2():
-    e = env("humanoid_17x1")
-    step = jitted("humanoid_17x1", "dense", "step")
-    actions = jnp.full((17, 1), 0.5)  # ctrl = 0.4 * 0.5 through ctrlrange [-0.4, 0.4]
-    key = jax.random.PRNGKey(4)
-    state = placed_humanoid(e, 1.4)
-    next_state, ts = step(state, actions, key)
-    assert not bool(ts.terminal) and int(next_state.step) == 1
-    com_velocity = (e.forward_position(next_state.data) - e.forward_position(state.data)) / 0.015
-    expected = 1.25 * com_velocity + 5.0 - 0.1 * 17 * 0.2**2 - e.extra_cost(next_state.data)
-    assert math.isclose(float(ts.reward), float(expected), rel_tol=1e-4, abs_tol=1e-4)
-    for z, lying in ((2.1, False), (0.5, True)):
-        next_state, ts = step(placed_humanoid(e, z, lying), actions, key)
-        assert bool(ts.terminal) and not bool(ts.truncated) and int(next_state.step) == 0, z
+    """Torso z in (1, 2): the episode goes on; above (2.1) or below (0.5, lying so that no contact holds it
+    up): terminal, auto-reset. One step of the sparse rollout's program, as Hopper's."""
+    e = env("humanoid_17x1", "sparse")
+    assert e.terminate_when_unhealthy and tuple(e.healthy_z_range) == (1.0, 2.0)
+    c, s = math.cos(math.pi / 4), math.sin(math.pi / 4)  # 90 degrees about y: the feet clear the floor
+    lying = {2: 0.5, 3: c, 4: 0.0, 5: s, 6: 0.0}
+    states = placed_states("humanoid_17x1", [{2: 1.4}, {2: 2.1}, lying, {2: 1.4}])
+    unhealthy = np.isin(np.arange(SPARSE_BATCH), [1, 2])
+    np.testing.assert_array_equal(np.asarray(jax.vmap(e.is_healthy)(states.data)), ~unhealthy)
+    _, _, terminal, truncated, steps = first_step("humanoid_17x1", states, 0.5)
+    np.testing.assert_array_equal(terminal, unhealthy)
+    assert not truncated.any()
+    np.testing.assert_array_equal(steps, np.where(unhealthy, 0, 1))
 
 
 # ----- Reacher4 -----
