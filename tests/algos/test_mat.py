@@ -3,6 +3,7 @@ sees earlier agents' actions only), teacher-forced parallel decoding against seq
 Gaussian head and the PPO objective by hand, the config / trainer path, and a learning test on dense
 Navigation like the other baselines' (tests/algos/test_learning_baselines.py)."""
 
+import functools
 import math
 
 import jax
@@ -151,37 +152,49 @@ TINY = dict(
 )  # fmt: skip
 
 
+@functools.cache
+def minibatch_programs():
+    """MAT's nets on ToyEnv (entropy bonus off) and the jitted `init`, `minibatch_update` and
+    `evaluate_actions`, built once for both signs: eager calls of the transformer dispatch op by op."""
+    config = Config(**{**TINY, "mat_entropy_coef": 0.0})
+    nets = mat.make_nets(config, ToyEnv())
+    init = jax.jit(lambda key, hp: mat.init(nets, key, hp))
+    step = jax.jit(lambda learner, b, hp: mat.minibatch_update(nets, learner, b, hp))
+    evaluate = jax.jit(
+        lambda params, obs, act: mat.evaluate_actions(nets.net, params, obs, act, nets.action_mask)
+    )
+    return config, nets, init, step, evaluate
+
+
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_mat_minibatch_step_moves_log_probs_along_the_advantage_and_values_toward_the_target(sign):
     """One `minibatch_update` alone (MAT's one loss, entropy bonus off): at ratio 1 the policy loss is
     -mean(advantage), the value loss is MAT's Huber by hand, the conditional log-probs of the taken joint
     actions rise for a positive advantage and fall for a negative one; 30 steps (at a 10x rate) move the
     per-agent values most of the way to their target."""
-    env = ToyEnv()
-    config = Config(**{**TINY, "mat_entropy_coef": 0.0})
-    nets = mat.make_nets(config, env)
+    config, nets, init, step, evaluate_actions = minibatch_programs()
     hp = make_hparams(config, actor_lr=1e-3)
-    learner = mat.init(nets, jax.random.key(0), hp)
+    learner = init(jax.random.key(0), hp)
     n = 64
     k_obs, k_act = jax.random.split(jax.random.key(1))
     obs = jax.random.normal(k_obs, (n, nets.n_agents, nets.obs_dim))
     actions = 0.3 * jax.random.normal(k_act, (n, nets.n_agents, nets.act_dim)) * nets.action_mask
-    evaluate = lambda learner: mat.evaluate_actions(nets.net, learner.params, obs, actions, nets.action_mask)
+    evaluate = lambda learner: evaluate_actions(learner.params, obs, actions)
     values, old_log_prob, _, _ = evaluate(learner)
     mb = mat.Samples(
         obs=obs, actions=actions, old_log_prob=old_log_prob, advantage=jnp.full((n, nets.n_agents), sign),
         old_value=values, target=jnp.full((n, nets.n_agents), 2.0),
     )  # fmt: skip
-    step = jax.jit(lambda lr, b, hp: mat.minibatch_update(nets, lr, b, hp))
     new, m = step(learner, mb, hp)
     np.testing.assert_allclose(float(m["policy_loss"]), -sign, rtol=1e-6)
     np.testing.assert_allclose(float(m["value_loss"]), float(jnp.mean(0.5 * (values - 2.0) ** 2)), rtol=1e-5)
     assert float(sign * jnp.mean(evaluate(new)[1] - old_log_prob)) > 0.0
     gap0 = float(jnp.mean(jnp.abs(values - 2.0)))
     fast = make_hparams(config, actor_lr=1e-2)  # one optimiser for the whole network: a faster rate here
-    new = mat.init(nets, jax.random.key(0), fast)
+    new = init(jax.random.key(0), fast)
     for _ in range(30):
-        new, m = step(new, mb.replace(old_value=evaluate(new)[0], old_log_prob=evaluate(new)[1]), fast)
+        values_now, log_prob_now = evaluate(new)[:2]
+        new, m = step(new, mb.replace(old_value=values_now, old_log_prob=log_prob_now), fast)
     assert float(jnp.mean(jnp.abs(evaluate(new)[0] - 2.0))) < 0.5 * gap0
 
 
