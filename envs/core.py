@@ -155,6 +155,12 @@ class MultiAgentEnv:
 
     def step(self, state: Any, actions: jax.Array, key: jax.Array) -> tuple[Any, TimeStep]:
         """One env step with auto-reset. `actions`: [n_agents, act_dim] in [-1, 1]."""
+        out_state, timestep, _ = self.step_with_final(state, actions, key)
+        return out_state, timestep
+
+    def step_with_final(self, state: Any, actions: jax.Array, key: jax.Array) -> tuple[Any, TimeStep, Any]:
+        """`step`, and the state it reached before any auto-reset (an ended episode's final state, whose
+        observation and global state are the timestep's `final_obs` / `final_global_state`)."""
         if actions.shape != (self.n_agents, self.act_dim):
             raise ValueError(
                 f"{self.name}: actions must have shape {(self.n_agents, self.act_dim)}, got {actions.shape}"
@@ -174,7 +180,7 @@ class MultiAgentEnv:
         timestep = TimeStep(
             obs, gstate, jnp.asarray(reward, jnp.float32), terminal, truncated, final_obs, final_gstate, info
         )
-        return out_state, timestep
+        return out_state, timestep, next_state
 
     def random_actions(self, key: jax.Array) -> jax.Array:
         """Uniform actions in [-1, 1], zero where masked."""

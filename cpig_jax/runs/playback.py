@@ -10,8 +10,9 @@ evaluation return the trainer reports for that key (tests/viz/test_render.py che
 Besides the returns it keeps, per step, a small snapshot of the env state (MPE: the whole state; MJX: qpos
 and qvel, and the task's other fields, instead of the whole mjx.Data), each agent's intention code (the
 codebook index its execution-mode encoder picks from its history; -1 without an intention learner) and the
-reward. The state an episode ends in is not in the env's output (the env auto-resets), so the last
-pre-step state and actions of each episode are carried and stepped once more with `env.step_state`.
+reward. The state an episode ends in is not the state `env.step` returns (it auto-resets), so the scan
+steps with `env.step_with_final`, which also returns the reached state, and carries each episode's
+(one program holds one copy of the env step: an MJX step is most of its compiling).
 """
 
 from __future__ import annotations
@@ -180,11 +181,12 @@ def make_player(config: Config, env: MultiAgentEnv, algo: Algorithm, n: int):
             env_state, history, global_state, alive, last = carry
             act_key, step_key = jax.random.split(k)
             actions = act(learner, history, global_state, jax.random.split(act_key, n), state.hparams, False)
-            next_state, ts = jax.vmap(env.step)(env_state, actions, jax.random.split(step_key, n))
+            keys = jax.random.split(step_key, n)
+            next_state, ts, reached = jax.vmap(env.step_with_final)(env_state, actions, keys)
             ended = alive * ts.done
             reached_history = push_history(history, ts.final_obs, jnp.zeros_like(ts.done))
             last = jax.vmap(tree_where)(
-                ended > 0, (env_state, actions, codes_of(learner, reached_history)), last
+                ended > 0, (jax.vmap(snapshot)(reached), codes_of(learner, reached_history)), last
             )
             out = {
                 "frames": jax.vmap(snapshot)(env_state),
@@ -196,12 +198,11 @@ def make_player(config: Config, env: MultiAgentEnv, algo: Algorithm, n: int):
             history = push_history(history, ts.obs, ts.done)
             return (next_state, history, ts.global_state, alive, last), out
 
-        zero_actions = jnp.zeros((n, env.n_agents, env.act_dim))
-        last = (env_state, zero_actions, codes_of(learner, ro.obs_history))
+        # each episode's final state as the step that ended it reached it (before the auto-reset)
+        last = (jax.vmap(snapshot)(env_state), codes_of(learner, ro.obs_history))
         carry = (env_state, ro.obs_history, ro.global_state, jnp.ones((n,)), last)
         (_, _, _, _, last), out = jax.lax.scan(step, carry, jax.random.split(key, env.episode_length))
-        last_state, last_actions, final_codes = last
-        final = jax.vmap(lambda s, a: snapshot(env.jit_step_state(s, a)[0]))(last_state, last_actions)
+        final, final_codes = last
         out = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out)  # [n, T, ...]
         return {**out, "final": final, "final_codes": final_codes}
 

@@ -3,6 +3,7 @@ contact physics, observation index table, spec, option validation, registry, bat
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -320,15 +321,22 @@ def test_reset_distribution():
     "env", [Navigation(), Reference(), Navigation(episode_length=5)], ids=["nav", "ref", "nav5"]
 )
 def test_auto_reset_keeps_final_obs(env):
+    """`step` auto-resets at the time limit and keeps the reached state's observation as `final_obs`;
+    `step_with_final` is the same step and also returns that reached state."""
+
     def body(state, key):
         act_key, step_key = jax.random.split(key)
-        reached, _, _ = env.step_state(state, env.random_actions(act_key))
-        state, ts = env.step(state, env.random_actions(act_key), step_key)
-        return state, (ts, env.observe(reached), env.observe(state), state.step)
+        actions = env.random_actions(act_key)
+        reached, _, _ = env.step_state(state, actions)
+        next_state, ts = env.step(state, actions, step_key)
+        same = env.step_with_final(state, actions, step_key)
+        reached_obs, next_obs = env.observe(reached), env.observe(next_state)
+        out = (ts, reached_obs, next_obs, next_state.step, (next_state, ts), same)
+        return next_state, out
 
     state, _ = env.reset(jax.random.key(0))
     n_steps = 2 * env.episode_length
-    _, (ts, reached_obs, next_obs, steps) = jax.jit(
+    _, (ts, reached_obs, next_obs, steps, stepped, (*same, final)) = jax.jit(
         lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.key(1), n_steps))
     )(state)
     done = np.zeros(n_steps, bool)
@@ -337,6 +345,9 @@ def test_auto_reset_keeps_final_obs(env):
     assert not np.asarray(ts.terminal).any()
     # equal up to float rounding: XLA may fuse the two traced copies of the physics differently
     np.testing.assert_allclose(ts.final_obs, reached_obs, atol=1e-6)
+    chex.assert_trees_all_equal(tuple(same), stepped)  # step_with_final's step is step's
+    np.testing.assert_allclose(jax.vmap(env.observe)(final), ts.final_obs, atol=1e-6)
+    np.testing.assert_array_equal(final.step, np.arange(n_steps) % env.episode_length + 1)
     np.testing.assert_allclose(ts.obs, next_obs, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(steps)[done], 0)
     assert not np.allclose(ts.obs[done], ts.final_obs[done])
