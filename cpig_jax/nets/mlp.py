@@ -11,30 +11,68 @@ import jax.numpy as jnp
 import numpy as np
 
 
-@jax.custom_jvp
-def mish(x: jax.Array) -> jax.Array:
-    """Mish activation, x * tanh(softplus(x)) (the activation of CPQL's and CPIG's policy MLP).
-
-    Its derivative is given by hand (`_mish_jvp`) so that reverse mode keeps one tensor per activation, the
-    derivative, instead of autodiff's intermediates of softplus and tanh: in the 5-seed CPIG update the
-    elementwise kernels move the [seeds, agents, batch, 256] activations through memory several times each
-    (GPU profile, BENCHMARKS.md). The value is the same expression; the derivative is the exact one."""
+def _mish_value(x: jax.Array) -> jax.Array:
     return x * jnp.tanh(jax.nn.softplus(x))
 
 
-@mish.defjvp
-def _mish_jvp(primals, tangents):
-    # d/dx x tanh(sp(x)) = tanh(sp(x)) + x sech^2(sp(x)) sp'(x), with sp' = sigmoid and sech^2 = 1 - tanh^2
-    (x,), (t,) = primals, tangents
-    tanh_sp = jnp.tanh(jax.nn.softplus(x))
-    slope = tanh_sp + x * jax.nn.sigmoid(x) * (1.0 - tanh_sp * tanh_sp)
-    return x * tanh_sp, slope * t
+@jax.custom_vjp
+def mish(x: jax.Array) -> jax.Array:
+    """Mish activation, x * tanh(softplus(x)) (the activation of CPQL's and CPIG's policy MLP).
+
+    Its derivative is given by hand (`_mish_bwd`) so that reverse mode keeps one tensor per activation, its
+    input, instead of autodiff's intermediates of softplus and tanh: in the 5-seed CPIG update the
+    elementwise kernels move the [seeds, agents, batch, 256] activations through memory several times each
+    (GPU profile, BENCHMARKS.md). The backward pass recomputes the slope from that input in the kernel
+    that multiplies it with the cotangent, so each layer costs one elementwise kernel per pass. The value
+    is the same expression; the derivative is the exact one, written in jax ops so that it differentiates
+    again."""
+    return _mish_value(x)
 
 
+def _mish_slope(x: jax.Array) -> jax.Array:
+    # d/dx x tanh(sp(x)) = tanh(sp(x)) + x sech^2(sp(x)) sp'(x), with sp' = sigmoid and sech^2 = 1 - tanh^2.
+    # sp(x) is written log1p(exp(x)) here, not as the value's softplus: XLA then finds no subexpression
+    # shared with the forward pass, and computes the slope inside the backward kernel that multiplies it
+    # with the cotangent instead of keeping tanh(sp(x)) as a third tensor between the passes.
+    tanh_sp = jnp.tanh(jnp.log1p(jnp.exp(x)))
+    return tanh_sp + x * jax.nn.sigmoid(x) * (1.0 - tanh_sp * tanh_sp)
+
+
+def _mish_fwd(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return _mish_value(x), x
+
+
+def _mish_bwd(x: jax.Array, g: jax.Array) -> tuple[jax.Array]:
+    return (_mish_slope(x) * g,)
+
+
+mish.defvjp(_mish_fwd, _mish_bwd)
+
+
+@jax.custom_vjp
 def _exact_gelu(x: jax.Array) -> jax.Array:
-    # PyTorch's nn.GELU (what the reference implementations use) is the exact erf form; JAX defaults
-    # to the tanh approximation.
+    """Exact (erf) GELU, x Phi(x): PyTorch's nn.GELU, what the reference implementations use (JAX defaults
+    to the tanh approximation). Its derivative is given by hand for the reason of `mish`'s: reverse mode
+    keeps the input and the backward kernel recomputes the slope, one elementwise kernel per pass."""
     return jax.nn.gelu(x, approximate=False)
+
+
+def _gelu_slope(x: jax.Array) -> jax.Array:
+    # d/dx x Phi(x) = Phi(x) + x phi(x). Phi's erfc argument is written x * -sqrt(1/2), the value's
+    # -x * sqrt(1/2) to the bit, so that XLA shares nothing with the forward pass (see `_mish_slope`).
+    phi = jnp.exp(-0.5 * x * x) / math.sqrt(2.0 * math.pi)
+    return 0.5 * jax.lax.erfc(x * -math.sqrt(0.5)) + x * phi
+
+
+def _gelu_fwd(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return jax.nn.gelu(x, approximate=False), x
+
+
+def _gelu_bwd(x: jax.Array, g: jax.Array) -> tuple[jax.Array]:
+    return (_gelu_slope(x) * g,)
+
+
+_exact_gelu.defvjp(_gelu_fwd, _gelu_bwd)
 
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
@@ -102,6 +140,43 @@ def orthogonal(scale: float = 1.0, column_axis: int = -1) -> Callable[..., jax.A
     return init
 
 
+@jax.custom_vjp
+def dense(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """x @ kernel + bias over x's last axis, as flax's `nn.Dense` computes it, with a hand-written
+    backward pass (`_dense_bwd`): autodiff's kernel gradient is a matmul giving [out, in] and a transpose
+    to the kernel's [in, out], which XLA leaves as a copy kernel per layer under a vmap over seeds; this
+    one contracts the inputs with the cotangent and gives [in, out] directly."""
+    return jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ()))) + bias
+
+
+def _dense_fwd(x: jax.Array, kernel: jax.Array, bias: jax.Array):
+    return dense(x, kernel, bias), (x, kernel)
+
+
+def _dense_bwd(residuals, g: jax.Array):
+    x, kernel = residuals
+    lead = tuple(range(x.ndim - 1))
+    dx = jax.lax.dot_general(g, kernel, (((g.ndim - 1,), (1,)), ((), ())))
+    dkernel = jax.lax.dot_general(x, g, ((lead, lead), ((), ())))
+    return dx, dkernel, jnp.sum(g, axis=lead)
+
+
+dense.defvjp(_dense_fwd, _dense_bwd)
+
+
+class Dense(nn.Module):
+    """`nn.Dense(features)` with its defaults (LeCun-normal kernel, zero bias; the same parameter names,
+    shapes and initial values), computed by `dense`."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return dense(x, kernel, bias)
+
+
 class MLP(nn.Module):
     """Dense layers of widths `hidden` with `activation` between them, then a linear `out_dim` layer;
     `input_norm` puts a LayerNorm over the input first (`normalize_features`); `hidden_norm` a LayerNorm
@@ -127,6 +202,6 @@ class MLP(nn.Module):
         act = get_activation(self.activation)
         x = normalize_features(x, self.input_norm)
         for width in self.hidden:
-            x = nn.Dense(width)(x)
+            x = Dense(width)(x)
             x = act(nn.LayerNorm()(x) if self.hidden_norm else x)
-        return nn.Dense(self.out_dim)(x)
+        return Dense(self.out_dim)(x)

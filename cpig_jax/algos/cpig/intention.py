@@ -70,8 +70,13 @@ def init_codebook(key: jax.Array, n_codes: int = 5, code_dim: int = 128) -> Code
 def nearest_code(z_e: jax.Array, codebook: Codebook) -> tuple[jax.Array, jax.Array]:
     """Eq. 8: k = argmin_j ||z_e - e_j||^2 (ties -> lowest index); returns (k [...] int32, e_k [..., m])."""
     e = codebook.embeddings
-    # ||z||^2 - 2 z.e + ||e||^2 without materialising [..., K, m] differences.
-    dist = jnp.sum(z_e**2, axis=-1, keepdims=True) - 2.0 * z_e @ e.T + jnp.sum(e**2, axis=-1)
+    # ||z||^2 - 2 z.e + ||e||^2 without materialising [..., K, m] differences; z.e contracts the codebook on
+    # its own last axis, so XLA does not copy a transposed codebook for the matmul.
+    dist = (
+        jnp.sum(z_e**2, axis=-1, keepdims=True)
+        - 2.0 * jnp.einsum("...m,km->...k", z_e, e)
+        + jnp.sum(e**2, axis=-1)
+    )
     indices = jnp.argmin(dist, axis=-1).astype(jnp.int32)
     return indices, e[indices]
 
@@ -111,7 +116,8 @@ def ema_update(
     one_hot = jax.nn.one_hot(indices.reshape(-1), n_codes, dtype=z.dtype)  # [N, K]
     decay = jnp.asarray(decay, z.dtype)
     cluster_size = decay * codebook.cluster_size + (1.0 - decay) * jnp.sum(one_hot, axis=0)
-    embed_sum = decay * codebook.embed_sum + (1.0 - decay) * (one_hot.T @ z)
+    # one_hot^T z, contracted on the shared sample axis: no transposed copy of one_hot.
+    embed_sum = decay * codebook.embed_sum + (1.0 - decay) * jnp.einsum("nk,nm->km", one_hot, z)
     embeddings = embed_sum / _smoothed_counts(cluster_size, eps)[:, None]
     return Codebook(embeddings=embeddings, cluster_size=cluster_size, embed_sum=embed_sum)
 
