@@ -140,43 +140,6 @@ def orthogonal(scale: float = 1.0, column_axis: int = -1) -> Callable[..., jax.A
     return init
 
 
-@jax.custom_vjp
-def dense(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
-    """x @ kernel + bias over x's last axis, as flax's `nn.Dense` computes it, with a hand-written
-    backward pass (`_dense_bwd`): autodiff's kernel gradient is a matmul giving [out, in] and a transpose
-    to the kernel's [in, out], which XLA leaves as a copy kernel per layer under a vmap over seeds; this
-    one contracts the inputs with the cotangent and gives [in, out] directly."""
-    return jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ()))) + bias
-
-
-def _dense_fwd(x: jax.Array, kernel: jax.Array, bias: jax.Array):
-    return dense(x, kernel, bias), (x, kernel)
-
-
-def _dense_bwd(residuals, g: jax.Array):
-    x, kernel = residuals
-    lead = tuple(range(x.ndim - 1))
-    dx = jax.lax.dot_general(g, kernel, (((g.ndim - 1,), (1,)), ((), ())))
-    dkernel = jax.lax.dot_general(x, g, ((lead, lead), ((), ())))
-    return dx, dkernel, jnp.sum(g, axis=lead)
-
-
-dense.defvjp(_dense_fwd, _dense_bwd)
-
-
-class Dense(nn.Module):
-    """`nn.Dense(features)` with its defaults (LeCun-normal kernel, zero bias; the same parameter names,
-    shapes and initial values), computed by `dense`."""
-
-    features: int
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        return dense(x, kernel, bias)
-
-
 class MLP(nn.Module):
     """Dense layers of widths `hidden` with `activation` between them, then a linear `out_dim` layer;
     `input_norm` puts a LayerNorm over the input first (`normalize_features`); `hidden_norm` a LayerNorm
@@ -202,6 +165,6 @@ class MLP(nn.Module):
         act = get_activation(self.activation)
         x = normalize_features(x, self.input_norm)
         for width in self.hidden:
-            x = Dense(width)(x)
+            x = nn.Dense(width)(x)
             x = act(nn.LayerNorm()(x) if self.hidden_norm else x)
-        return Dense(self.out_dim)(x)
+        return nn.Dense(self.out_dim)(x)

@@ -1,19 +1,18 @@
-"""The network blocks' hand-written parts: the derivatives of Mish and exact GELU, the Dense layer's backward
-pass, and the first critic of the twin pair alone."""
+"""The network blocks' hand-written parts: the derivatives of Mish and exact GELU, and the first critic of the
+twin pair alone."""
 
 from __future__ import annotations
 
 import io
 from contextlib import redirect_stdout
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.ad_checkpoint import print_saved_residuals
 
 from cpig_jax.nets.critics import make_twin_critic
-from cpig_jax.nets.mlp import Dense, _exact_gelu, mish
+from cpig_jax.nets.mlp import _exact_gelu, mish
 
 
 def autodiff_mish(x):
@@ -61,37 +60,6 @@ def test_exact_gelu_derivative_is_autodiffs_in_float64_and_keeps_one_tensor():
         np.testing.assert_allclose(*curvature)
     xw, w = jnp.ones((4, 8)), jnp.ones((8, 8))
     assert len(saved_residuals(lambda w: jnp.sum(_exact_gelu(xw @ w)), w)) == 1
-
-
-def test_dense_is_flax_dense_with_the_same_parameters_values_and_gradients():
-    """Same parameter tree and initial values as `nn.Dense` (LeCun-normal kernel, zero bias); the same
-    outputs; in float64 the same gradients for the input, kernel and bias, also through a vmap over seeds
-    (where the hand-written backward pass matters) and to second order."""
-    x = jax.random.normal(jax.random.key(0), (3, 5, 7))
-    ours, flax_dense = Dense(4), nn.Dense(4)
-    params = ours.init(jax.random.key(1), x)
-    reference = flax_dense.init(jax.random.key(1), x)
-    assert jax.tree.structure(params) == jax.tree.structure(reference)
-    jax.tree.map(np.testing.assert_array_equal, params, reference)
-    np.testing.assert_array_equal(ours.apply(params, x), flax_dense.apply(params, x))
-    with jax.enable_x64():
-        x64 = jnp.asarray(x, jnp.float64)
-        p64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) + 0.1, params)  # a nonzero bias too
-        seeds = jax.tree.map(lambda a: jnp.stack([a, 2.0 * a]), p64)
-
-        def loss(module):
-            return lambda p, v: jnp.sum(jnp.tanh(module.apply(p, v)) ** 2)
-
-        close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)  # noqa: E731
-        grads = {m: jax.grad(loss(m), argnums=(0, 1)) for m in (ours, flax_dense)}
-        jax.tree.map(close, grads[ours](p64, x64), grads[flax_dense](p64, x64))
-        by_seed = {m: jax.vmap(g, in_axes=(0, None))(seeds, x64) for m, g in grads.items()}
-        jax.tree.map(close, by_seed[ours], by_seed[flax_dense])
-
-        def second(module):  # d/dx of the summed kernel gradient
-            return jax.grad(lambda v: jnp.sum(grads[module](p64, v)[0]["params"]["kernel"]))(x64)
-
-        close(second(ours), second(flax_dense))
 
 
 def test_apply_first_is_the_first_critic_with_its_action_gradient():

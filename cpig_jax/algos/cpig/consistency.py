@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpig_jax.nets.mlp import MLP, Dense, mish, normalize_features
+from cpig_jax.nets.mlp import MLP, mish, normalize_features
 
 WEIGHTINGS = ("uniform", "karras")
 
@@ -88,8 +88,8 @@ class TimeEmbedding(nn.Module):
         freqs = jnp.exp(-math.log(10000.0) * jnp.arange(half) / max(half - 1, 1))
         angles = t[..., None] * freqs
         features = jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
-        h = mish(Dense(2 * self.dim)(features))
-        return Dense(self.dim)(h)
+        h = mish(nn.Dense(2 * self.dim)(features))
+        return nn.Dense(self.dim)(h)
 
 
 class ConsistencyNet(nn.Module):
