@@ -518,7 +518,7 @@ class Timing:
     ms_per_iter: float  # median wall time of one training iteration (all seeds together)
     env_steps_per_s: float  # env steps of all seeds per second
     compile_s: float  # first call of the learning chunk (compilation + one run)
-    eval_share: float = float("nan")  # the chunk's evaluation over the whole chunk's time (it included)
+    eval_share: float = float("nan")  # evaluation seconds over the seconds of the chunk that includes it
 
 
 def available_algos() -> list[str]:

@@ -11,8 +11,9 @@ Besides the returns it keeps, per step, a small snapshot of the env state (MPE: 
 and qvel, and the task's other fields, instead of the whole mjx.Data), each agent's intention code (the
 codebook index its execution-mode encoder picks from its history; -1 without an intention learner) and the
 reward. The state an episode ends in is not the state `env.step` returns (it auto-resets), so the scan
-steps with `env.step_with_final`, which also returns the reached state, and carries each episode's
-(one program holds one copy of the env step: an MJX step is most of its compiling).
+steps with `env.step_with_final`, which also returns the reached state, and carries each episode's final
+state from the step that ended it (one program holds one copy of the env step: an MJX step is most of its
+compiling).
 """
 
 from __future__ import annotations
