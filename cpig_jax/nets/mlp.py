@@ -49,12 +49,16 @@ def _mish_bwd(x: jax.Array, g: jax.Array) -> tuple[jax.Array]:
 mish.defvjp(_mish_fwd, _mish_bwd)
 
 
+def _gelu_value(x: jax.Array) -> jax.Array:
+    return jax.nn.gelu(x, approximate=False)
+
+
 @jax.custom_vjp
 def _exact_gelu(x: jax.Array) -> jax.Array:
     """Exact (erf) GELU, x Phi(x): PyTorch's nn.GELU, what the reference implementations use (JAX defaults
     to the tanh approximation). Its derivative is given by hand for the reason of `mish`'s: reverse mode
     keeps the input and the backward kernel recomputes the slope, one elementwise kernel per pass."""
-    return jax.nn.gelu(x, approximate=False)
+    return _gelu_value(x)
 
 
 def _gelu_slope(x: jax.Array) -> jax.Array:
@@ -65,7 +69,7 @@ def _gelu_slope(x: jax.Array) -> jax.Array:
 
 
 def _gelu_fwd(x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    return jax.nn.gelu(x, approximate=False), x
+    return _gelu_value(x), x
 
 
 def _gelu_bwd(x: jax.Array, g: jax.Array) -> tuple[jax.Array]:

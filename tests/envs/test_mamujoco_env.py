@@ -327,7 +327,7 @@ def test_sparse_global_state_is_the_dense_one_then_x_minus_x_init(name):
     np.testing.assert_array_equal(e.obs_index, env(name).obs_index)  # agent observations unchanged
 
 
-def placed_states(name: str, placements) -> tuple:
+def placed_states(name: str, placements):
     """SPARSE_BATCH sparse-reward states at qpos0 and zero velocity, state i changed by `placements[i]`
     (qpos index -> value, or ("qvel", index) -> value), the states past the list as its last; x_init = the
     root x."""
