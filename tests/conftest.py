@@ -51,6 +51,15 @@ if OPT_FLAG not in _flags:
 if EMITTER_FLAG not in _flags and _xla_accepts(f"{EMITTER_FLAG}=false"):
     _flags = f"{_flags} {EMITTER_FLAG}=false"  # xdist workers inherit it: only the controller probes
 os.environ["XLA_FLAGS"] = _flags.strip()
+# Child processes of the modules marked `children_compile_fast` (the CLI, the MuJoCo CLI run, the
+# reproduction driver, the device runner, the benchmark smoke, the sharding child) run at LLVM level 0:
+# they train a few hundred steps each, so their time is XLA compiling, which level 0 cuts by about 40% (a
+# 4-seed tiny CLI run of 400 steps: 46 s -> 27 s on the 2-core machine, 2026-12-24). Their numbers are
+# compared only with other children's of the same flags (the persistent cache keys on XLA_FLAGS: they share
+# compiles with each other, not with this process). This process and unmarked modules' children keep level 1.
+CHILD_XLA_FLAGS = " ".join(
+    f"{OPT_FLAG}=0" if flag.startswith(f"{OPT_FLAG}=") else flag for flag in os.environ["XLA_FLAGS"].split()
+)
 
 TOP_MODULES = 15  # rows of the per-module time table printed at the end
 TOP_PROGRAMS = 10  # rows of the per-program compile table printed at the end
@@ -107,6 +116,9 @@ def _use_cache(cache_dir: str) -> None:
 def pytest_configure(config: pytest.Config) -> None:
     global _owned_dir
     config.addinivalue_line("markers", "xdist_group(name): run these tests on one pytest-xdist worker")
+    config.addinivalue_line(
+        "markers", "children_compile_fast: this module's child processes run XLA at LLVM level 0 (conftest)"
+    )
     workerinput = getattr(config, "workerinput", None)
     if workerinput is not None:  # an xdist worker: use the controller's directory
         cache_dir = workerinput["jax_cache_dir"]
@@ -152,6 +164,19 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if item.path.name not in SPREAD:
             item.add_marker(pytest.mark.xdist_group(item.path.name))
     items.sort(key=lambda item: rank.get(item.path.name, len(HEAVY_FIRST) + 1))  # stable: else file order
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _children_compile_fast(request: pytest.FixtureRequest):
+    """In a module marked `children_compile_fast`, its children get CHILD_XLA_FLAGS (they inherit
+    os.environ); this process's XLA backend is started first, so it keeps the level it started with."""
+    if request.node.get_closest_marker("children_compile_fast") is None:
+        yield
+        return
+    jax.devices()  # the backend reads XLA_FLAGS once, at its start
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("XLA_FLAGS", CHILD_XLA_FLAGS)
+        yield
 
 
 @pytest.hookimpl(optionalhook=True)

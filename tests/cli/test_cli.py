@@ -36,6 +36,8 @@ from cpig_jax.runs import checkpoint, outputs, progress
 from cpig_jax.runs import spec as run_spec
 from tests.tiny_cli import TINY
 
+pytestmark = pytest.mark.children_compile_fast  # tests/conftest.py: their children at LLVM level 0
+
 ROOT = Path(__file__).resolve().parents[2]
 FOUR_SEEDS = [*TINY, "--seeds", "4"]
 
@@ -198,11 +200,12 @@ def test_sigint_saves_a_resumable_checkpoint(reference, tmp_path, cache_dir):
     assert 100 <= stopped < 3000
     rows = csv_rows(out / "metrics.csv")
     assert max(int(r["step"]) for r in rows) == stopped  # every recorded chunk is in the checkpoint
-    ok(["--resume", out, "--steps", stopped + 100], cache_dir)
+    # resumed to the reference's 400 steps: its buffer is capped as the reference's (302 slots for a shorter
+    # --steps 300 would be another program, equal at LLVM level 1 but not at the children's level 0)
+    ok(["--resume", out, "--steps", 400], cache_dir)
     rows = csv_rows(out / "metrics.csv")
-    assert [int(r["step"]) for r in rows[::4]] == list(range(100, stopped + 200, 100))
-    reference_rows = without_wall_time(csv_rows(reference / "metrics.csv"))
-    assert without_wall_time(rows)[: len(reference_rows)] == reference_rows[: len(rows)]
+    assert [int(r["step"]) for r in rows[::4]] == list(range(100, 500, 100))
+    assert without_wall_time(rows) == without_wall_time(csv_rows(reference / "metrics.csv"))
 
 
 @pytest.mark.slow
@@ -577,3 +580,10 @@ def test_metrics_csv_cells_keep_float32_values_exactly_in_fewer_digits(tmp_path)
 def test_final_line_rounds_returns_and_names_a_non_finite_one():
     assert _return_text(-19.3338335) == "-19.334" and _return_text(0.4405114999999995) == "0.441"
     assert _return_text(None) == "nan"  # summary.json's null for a diverged run
+
+
+def test_children_of_this_module_compile_at_llvm_level_0():
+    """tests/conftest.py's `children_compile_fast`: a child of this module inherits LLVM level 0."""
+    code = "import os; print(os.environ['XLA_FLAGS'])"
+    child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "--xla_backend_optimization_level=0" in child.split()

@@ -7,6 +7,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.children_compile_fast  # tests/conftest.py: their children at LLVM level 0
+
 TINY = [
     "--steps", "40", "--eval-every", "20", "--eval-episodes", "1", "--n-envs", "2",
     "--set", "updates_per_step=1", "--set", "warmup_steps=20", "--set", "batch_size=8",

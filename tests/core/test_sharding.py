@@ -19,6 +19,8 @@ import pytest
 from cpig_jax.cli.run import main
 from cpig_jax.core.sharding import check_runs_divisible, run_mesh
 
+pytestmark = pytest.mark.children_compile_fast  # tests/conftest.py: their children at LLVM level 0
+
 ROOT = Path(__file__).resolve().parents[2]
 N_DEVICES = 4
 

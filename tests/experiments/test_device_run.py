@@ -5,10 +5,14 @@ import subprocess
 import sys
 import tarfile
 
+import pytest
+
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, REPO)
 
 from experiments import device_run  # noqa: E402
+
+pytestmark = pytest.mark.children_compile_fast  # tests/conftest.py: their children at LLVM level 0
 
 
 def test_every_preset_names_existing_scripts_and_valid_reproduce_flags():

@@ -13,6 +13,8 @@ sys.path.insert(0, REPO)
 from experiments import reproduce  # noqa: E402
 from experiments import reproduce_report as rr  # noqa: E402
 
+pytestmark = pytest.mark.children_compile_fast  # tests/conftest.py: their children at LLVM level 0
+
 
 def write_metrics(cell_dir, rows, sweep=None):
     """rows: (step, seed, eval_return, train_coverage[, sweep value]) as run.py writes them."""
