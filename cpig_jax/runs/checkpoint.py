@@ -32,6 +32,7 @@ import shutil
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -216,12 +217,17 @@ class _FailedWriterTasks(logging.Filter):
 def _quiet_failed_writer_tasks() -> None:
     """After a failed save, for the rest of the process: orbax's writer tasks keep failing in the background
     for a while (tensorstore calls back into event loops orbax has closed: "RuntimeError: Event loop is
-    closed", printed through sys.excepthook), and asyncio reports their exceptions when it collects them.
-    Those reports are dropped; any other error is printed as before."""
+    closed", printed through sys.excepthook), and asyncio reports their exceptions when it collects them;
+    a writer whose fragments' coroutines were made but never run (their event loop gone) leaves Python's
+    "coroutine '..write_fragment' was never awaited" warning for when they are collected, at exit. Those
+    reports are dropped; any other error or warning is printed as before."""
     logger = logging.getLogger("asyncio")
     if any(isinstance(f, _FailedWriterTasks) for f in logger.filters):
         return
     logger.addFilter(_FailedWriterTasks())
+    warnings.filterwarnings(
+        "ignore", message=r"coroutine '[\w.<>]*write_fragment' was never awaited", category=RuntimeWarning
+    )
     previous = sys.excepthook
 
     def excepthook(kind: type[BaseException], value: BaseException, tb: Any) -> None:

@@ -1,5 +1,10 @@
 """Checkpoints: exact round trip (typed PRNG keys, empty leaves), atomic replacement, refusals."""
 
+import gc
+import logging
+import sys
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -95,3 +100,37 @@ def test_damaged_bytes_or_metadata_are_refused(tmp_path):
     (path / "meta" / "metadata").write_text('{"format": 1, "identity"')
     with pytest.raises(CheckpointError, match="unreadable checkpoint metadata"):
         checkpoint.restore(path, template, IDENTITY)
+
+
+def test_after_a_failed_save_only_the_failed_writers_reports_are_dropped(monkeypatch):
+    """Once a save has failed, orbax's leftover writers report at exit (asyncio's "exception was never
+    retrieved", "Event loop is closed", an un-run fragment writer's "never awaited"): those go, so the CLI's
+    one-line error stays one line; another coroutine's warning and other errors still show."""
+    logger = logging.getLogger("asyncio")
+    ours = [f for f in logger.filters if not isinstance(f, checkpoint._FailedWriterTasks)]
+    monkeypatch.setattr(logger, "filters", ours)  # this process's own filters come back afterwards
+    monkeypatch.setattr(sys, "excepthook", sys.excepthook)
+
+    def never_run(name):
+        async def coroutine():
+            pass
+
+        coroutine.__qualname__ = name
+        coroutine()  # made, never awaited: Python warns when it is collected
+
+    def warnings_of(name):
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("default")
+            checkpoint._quiet_failed_writer_tasks()
+            never_run(name)
+            gc.collect()
+        return [str(w.message) for w in seen if issubclass(w.category, RuntimeWarning)]
+
+    assert warnings_of("_write_array.<locals>.write_fragment") == []
+    assert warnings_of("some_other_task") == ["coroutine 'some_other_task' was never awaited"]
+    message = "Task exception was never retrieved"
+    record = logging.LogRecord("asyncio", logging.ERROR, "", 0, message, (), None)
+    record.exc_info = (OSError, OSError(28, "No space left on device"), None)
+    assert not all(f.filter(record) for f in logger.filters)
+    record.exc_info = (ValueError, ValueError("a bug"), None)
+    assert all(f.filter(record) for f in logger.filters)
