@@ -51,12 +51,14 @@ if OPT_FLAG not in _flags:
 if EMITTER_FLAG not in _flags and _xla_accepts(f"{EMITTER_FLAG}=false"):
     _flags = f"{_flags} {EMITTER_FLAG}=false"  # xdist workers inherit it: only the controller probes
 os.environ["XLA_FLAGS"] = _flags.strip()
-# Child processes of the modules marked `children_compile_fast` (the CLI, the MuJoCo CLI run, the
-# reproduction driver, the device runner, the benchmark smoke, the sharding child) run at LLVM level 0:
-# they train a few hundred steps each, so their time is XLA compiling, which level 0 cuts by about 40% (a
-# 4-seed tiny CLI run of 400 steps: 46 s -> 27 s on the 2-core machine, 2026-12-24). Their numbers are
-# compared only with other children's of the same flags (the persistent cache keys on XLA_FLAGS: they share
-# compiles with each other, not with this process). This process and unmarked modules' children keep level 1.
+# Child processes of the modules marked `children_compile_fast` (the CLI, the MuJoCo CLI run, the render
+# CLI, the reproduction driver, the device runner, the benchmark smoke, the sharding child, the multihost
+# workers) run at LLVM level 0: they train a few hundred steps each, so their time is XLA compiling, which
+# level 0 cuts by about 40% (a 4-seed tiny CLI run of 400 steps: 46 s -> 27 s on the 2-core machine,
+# 2026-12-24). Their numbers are compared with other children's of the same flags, recomputed in this
+# process from what they saved (playback from a checkpoint), or with a tolerance (the multihost workers'
+# against this process's run, rtol 1e-4); the persistent cache keys on XLA_FLAGS, so they share compiles with
+# each other, not with this process. This process and unmarked modules' children keep level 1.
 CHILD_XLA_FLAGS = " ".join(
     f"{OPT_FLAG}=0" if flag.startswith(f"{OPT_FLAG}=") else flag for flag in os.environ["XLA_FLAGS"].split()
 )

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.children_compile_fast  # tests/conftest.py: their children at LLVM level 0
+
 ROOT = Path(__file__).resolve().parents[2]
 SEEDS = [0, 1, 2, 3]
 

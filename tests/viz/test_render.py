@@ -31,6 +31,8 @@ from cpig_jax.viz import render
 from tests import browser
 from tests.tiny_cli import TINY
 
+pytestmark = pytest.mark.children_compile_fast  # tests/conftest.py: their children at LLVM level 0
+
 ROOT = Path(__file__).resolve().parents[2]
 SWEEP = ["--seeds", "2", "--seed", "5", "--sweep", "actor_lr=1e-3,1e-2", "--steps", "200"]
 RUN_NAMES = ["seed=5,actor_lr=0.001", "seed=6,actor_lr=0.001", "seed=5,actor_lr=0.01", "seed=6,actor_lr=0.01"]
