@@ -46,6 +46,10 @@ def _xla_accepts(flag: str) -> bool:
 
 
 _flags = os.environ.get("XLA_FLAGS", "")
+# Whether the XLA_FLAGS the suite started with named the level: decided by the first process (pytest's,
+# before it adds the flag), inherited by xdist workers, which see the flag it added.
+LEVEL_GIVEN_VAR = "CPIG_TEST_XLA_LEVEL_GIVEN"
+os.environ.setdefault(LEVEL_GIVEN_VAR, "1" if OPT_FLAG in _flags else "0")
 if OPT_FLAG not in _flags:
     _flags = f"{_flags} {OPT_FLAG}=1"
 if EMITTER_FLAG not in _flags and _xla_accepts(f"{EMITTER_FLAG}=false"):
@@ -58,9 +62,11 @@ os.environ["XLA_FLAGS"] = _flags.strip()
 # 2026-12-24). Their numbers are compared with other children's of the same flags, recomputed in this
 # process from what they saved (playback from a checkpoint), or with a tolerance (the multihost workers'
 # against this process's run, rtol 1e-4); the persistent cache keys on XLA_FLAGS, so they share compiles with
-# each other, not with this process. This process and unmarked modules' children keep level 1.
+# each other, not with this process. This process and unmarked modules' children keep level 1; a level
+# named in the XLA_FLAGS the suite started with is every process's.
 CHILD_XLA_FLAGS = " ".join(
-    f"{OPT_FLAG}=0" if flag.startswith(f"{OPT_FLAG}=") else flag for flag in os.environ["XLA_FLAGS"].split()
+    f"{OPT_FLAG}=0" if flag.startswith(f"{OPT_FLAG}=") and os.environ[LEVEL_GIVEN_VAR] == "0" else flag
+    for flag in os.environ["XLA_FLAGS"].split()
 )
 
 TOP_MODULES = 15  # rows of the per-module time table printed at the end

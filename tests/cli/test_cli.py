@@ -583,7 +583,9 @@ def test_final_line_rounds_returns_and_names_a_non_finite_one():
 
 
 def test_children_of_this_module_compile_at_llvm_level_0():
-    """tests/conftest.py's `children_compile_fast`: a child of this module inherits LLVM level 0."""
+    """tests/conftest.py's `children_compile_fast`: a child of this module inherits LLVM level 0 (unless the
+    suite was started with a level of its own)."""
     code = "import os; print(os.environ['XLA_FLAGS'])"
     child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert "--xla_backend_optimization_level=0" in child.split()
+    level = [flag for flag in child.split() if flag.startswith("--xla_backend_optimization_level=")]
+    assert os.environ["CPIG_TEST_XLA_LEVEL_GIVEN"] == "1" or level == ["--xla_backend_optimization_level=0"]
