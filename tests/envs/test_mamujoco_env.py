@@ -17,6 +17,7 @@ import pytest
 import envs
 from envs.mamujoco import envs as mamujoco_envs
 from envs.mamujoco import graph
+from tests import fast_compile
 
 NAMES = ["halfcheetah_2x3", "halfcheetah_6x1", "hopper_3x1", "humanoid_17x1", "reacher4_2x1"]
 LOCOMOTION = NAMES[:4]
@@ -48,7 +49,7 @@ def env(name: str, reward: str = "dense", **options):
 @functools.cache
 def jitted(name: str, reward: str, method: str, vmapped: bool = False, **options):
     fn = getattr(env(name, reward, **options), method)
-    return jax.jit(jax.vmap(fn) if vmapped else fn)
+    return fast_compile.jit(jax.vmap(fn) if vmapped else fn)
 
 
 # ----- spec and options -----
@@ -145,7 +146,7 @@ def observe_pair(name: str, reward: str = "dense"):
             state = e.state_from(qpos, qvel, x_init)
         return e.observe(state), e.obs_from_global(e.global_state(state))
 
-    return jax.jit(jax.vmap(f))
+    return fast_compile.jit(jax.vmap(f))
 
 
 @pytest.mark.parametrize("reward", ["dense", "sparse"])
@@ -202,8 +203,8 @@ def test_halfcheetah_dense_reward_truncation_autoreset_and_vmap():
         assert np.all(np.asarray(state.step) == (0 if truncated else t % 3))
         if truncated:  # auto-reset: obs of the new episode, final_obs of the reached state
             assert not np.allclose(np.asarray(ts.obs), np.asarray(ts.final_obs))
-            np.testing.assert_allclose(
-                np.asarray(ts.global_state), np.asarray(jax.vmap(e.global_state)(state))
+            np.testing.assert_allclose(  # two programs: float32 rounding apart
+                np.asarray(ts.global_state), np.asarray(jax.vmap(e.global_state)(state)), rtol=1e-6
             )
         else:
             np.testing.assert_array_equal(np.asarray(ts.obs), np.asarray(ts.final_obs))
@@ -246,7 +247,7 @@ def sparse_rollout(name: str):
         states, ts = step(states, *xs)
         return states, (ts.reward, ts.final_global_state, ts.terminal, ts.truncated, states.step)
 
-    return jax.jit(lambda states, actions, keys: jax.lax.scan(body, states, (actions, keys))[1])
+    return fast_compile.jit(lambda states, actions, keys: jax.lax.scan(body, states, (actions, keys))[1])
 
 
 def sparse_start(name: str, x_init_shift):
@@ -311,7 +312,7 @@ def both_global_states(name: str):
         state = sparse.state_from(qpos, qvel, x_init)
         return sparse.global_state(state), dense.global_state(state)
 
-    return jax.jit(jax.vmap(f))
+    return fast_compile.jit(jax.vmap(f))
 
 
 @pytest.mark.parametrize("name", LOCOMOTION)

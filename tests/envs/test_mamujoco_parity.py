@@ -29,6 +29,7 @@ from gymnasium_robotics.envs.multiagent_mujoco import obsk  # noqa: E402
 import envs  # noqa: E402
 from envs.mamujoco import graph  # noqa: E402
 from envs.mamujoco.base import ASSET_DIR, ASSET_SOLVER, load_model  # noqa: E402
+from tests import fast_compile  # noqa: E402
 
 MAMUJOCO = {
     "halfcheetah_2x3": ("HalfCheetah", "2x3"),
@@ -73,12 +74,12 @@ def observe_fn(name: str):
         state = e.state_from(qpos, qvel)
         return e.agent_obs(state), e.global_state(state), e.features(state)
 
-    return jax.jit(f)
+    return fast_compile.jit(f)
 
 
 @functools.cache
 def step_fn(name: str):
-    return jax.jit(env(name).step_state)
+    return fast_compile.jit(env(name).step_state)
 
 
 def random_states(model: mujoco.MjModel, n: int, seed: int, qvel_scale: float = 3.0):
@@ -347,12 +348,12 @@ ASSET_DYNAMICS = [d for d in DYNAMICS if d[0] == "hopper_3x1"]
 @pytest.mark.parametrize("name,qpos_tol,qvel_tol,horizon", ASSET_DYNAMICS)
 def test_asset_solver_option_dynamics_match_mujoco_c_stepping(name, qpos_tol, qvel_tol, horizon):
     e = asset_env(name)
-    check_dynamics(e, jax.jit(e.step_state), qpos_tol, qvel_tol, horizon)
+    check_dynamics(e, fast_compile.jit(e.step_state), qpos_tol, qvel_tol, horizon)
 
 
 def check_dynamics(e, step, qpos_tol, qvel_tol, horizon):
     name = e.name
-    state = jax.jit(e.reset_state)(jax.random.PRNGKey(7))
+    state = fast_compile.jit(e.reset_state)(jax.random.PRNGKey(7))
     actions = (
         np.asarray(
             jax.random.uniform(jax.random.PRNGKey(8), (DYN_STEPS, e.n_agents, e.act_dim), minval=-1, maxval=1)
@@ -410,7 +411,7 @@ def test_capped_solver_dynamics_match_mujoco_c_stepping_of_the_same_model(name, 
         options["solver_iterations"],
         options["ls_iterations"],
     )
-    state = jax.jit(e.reset_state)(jax.random.PRNGKey(7))
+    state = fast_compile.jit(e.reset_state)(jax.random.PRNGKey(7))
     steps = 25
     actions = (
         np.asarray(
@@ -419,7 +420,7 @@ def test_capped_solver_dynamics_match_mujoco_c_stepping_of_the_same_model(name, 
         * e.action_mask
     )
     _, c_qpos, c_qvel = c_trajectory(e, state, actions, model=e.mj_model)
-    step = jax.jit(e.step_state)
+    step = fast_compile.jit(e.step_state)
     mjx_qpos, mjx_qvel = [], []
     s = state
     for a in actions:
@@ -455,7 +456,7 @@ def test_rewards_terminals_and_global_state_match_gymnasium_v5_on_the_same_model
         warnings.simplefilter("ignore")
         single = gymnasium.make(GYM_IDS[name], xml_file=os.path.join(ASSET_DIR, e.asset)).unwrapped
     single.reset(seed=0)
-    state = jax.jit(e.reset_state)(jax.random.PRNGKey(9))
+    state = fast_compile.jit(e.reset_state)(jax.random.PRNGKey(9))
     single.set_state(np.asarray(state.data.qpos, np.float64), np.asarray(state.data.qvel, np.float64))
     rng = np.random.default_rng(10)
     for _ in range(5):
