@@ -23,13 +23,15 @@ from pathlib import Path
 import jax
 import pytest
 
+from tests import fast_compile
+
 # LLVM optimisation level 1 instead of XLA's default for the CPU code of every test program (this process,
 # xdist workers and subprocesses inherit XLA_FLAGS; set before any backend starts). Measured 2026-12-18 on
 # the 2-core CI-class machine: tests/core/test_trainer.py 176 s -> 64 s (157 s -> 46 s of XLA compiling),
 # CPIG's learning test 150 s -> 113 s. Level 0 compiles faster still but runs the learning tests 3.5x slower
 # (525 s). Only code generation changes; the numbers stay within float32 rounding (the golden-metrics test
 # passes). An XLA_FLAGS that already names the level (or the emitter flag below) wins.
-OPT_FLAG = "--xla_backend_optimization_level"
+OPT_FLAG = fast_compile.OPT_FLAG
 # XLA's older CPU code generators (elemental IR emitters) instead of its MLIR fusion emitters: measured
 # 2026-12-22 on the 2-core machine, jax 0.10.2, each alone: tests/core/test_trainer.py 47 s -> 36 s (33 s ->
 # 23 s of XLA compiling), CPIG's learning test + the golden-metrics runs 162 s -> 129 s, two MJX-vs-C
@@ -46,10 +48,8 @@ def _xla_accepts(flag: str) -> bool:
 
 
 _flags = os.environ.get("XLA_FLAGS", "")
-# Whether the XLA_FLAGS the suite started with named the level: decided by the first process (pytest's,
-# before it adds the flag), inherited by xdist workers, which see the flag it added.
-LEVEL_GIVEN_VAR = "CPIG_TEST_XLA_LEVEL_GIVEN"
-os.environ.setdefault(LEVEL_GIVEN_VAR, "1" if OPT_FLAG in _flags else "0")
+# The first process records whether the user named the level (xdist workers see the flag it adds).
+os.environ.setdefault(fast_compile.LEVEL_GIVEN_VAR, "1" if OPT_FLAG in _flags else "0")
 if OPT_FLAG not in _flags:
     _flags = f"{_flags} {OPT_FLAG}=1"
 if EMITTER_FLAG not in _flags and _xla_accepts(f"{EMITTER_FLAG}=false"):
@@ -57,17 +57,12 @@ if EMITTER_FLAG not in _flags and _xla_accepts(f"{EMITTER_FLAG}=false"):
 os.environ["XLA_FLAGS"] = _flags.strip()
 # Child processes of the modules marked `children_compile_fast` (the CLI, the MuJoCo CLI run, the render
 # CLI, the reproduction driver, the device runner, the benchmark smoke, the sharding child, the multihost
-# workers) run at LLVM level 0: they train a few hundred steps each, so their time is XLA compiling, which
-# level 0 cuts by about 40% (a 4-seed tiny CLI run of 400 steps: 46 s -> 27 s on the 2-core machine,
-# 2026-12-24). Their numbers are compared with other children's of the same flags, recomputed in this
+# workers) run at LLVM level 0 (tests/fast_compile.py): they train a few hundred steps each, so their time is
+# XLA compiling. Their numbers are compared with other children's of the same flags, recomputed in this
 # process from what they saved (playback from a checkpoint), or with a tolerance (the multihost workers'
 # against this process's run, rtol 1e-4); the persistent cache keys on XLA_FLAGS, so they share compiles with
-# each other, not with this process. This process and unmarked modules' children keep level 1; a level
-# named in the XLA_FLAGS the suite started with is every process's.
-CHILD_XLA_FLAGS = " ".join(
-    f"{OPT_FLAG}=0" if flag.startswith(f"{OPT_FLAG}=") and os.environ[LEVEL_GIVEN_VAR] == "0" else flag
-    for flag in os.environ["XLA_FLAGS"].split()
-)
+# each other, not with this process. This process and unmarked modules' children keep level 1.
+CHILD_XLA_FLAGS = fast_compile.child_xla_flags(os.environ["XLA_FLAGS"])
 
 TOP_MODULES = 15  # rows of the per-module time table printed at the end
 TOP_PROGRAMS = 10  # rows of the per-program compile table printed at the end

@@ -34,6 +34,7 @@ from cpig_jax.cli.run import (
 from cpig_jax.core.config import ConfigError
 from cpig_jax.runs import checkpoint, outputs, progress
 from cpig_jax.runs import spec as run_spec
+from tests import fast_compile
 from tests.tiny_cli import TINY
 
 pytestmark = pytest.mark.children_compile_fast  # tests/conftest.py: their children at LLVM level 0
@@ -588,4 +589,4 @@ def test_children_of_this_module_compile_at_llvm_level_0():
     code = "import os; print(os.environ['XLA_FLAGS'])"
     child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     level = [flag for flag in child.split() if flag.startswith("--xla_backend_optimization_level=")]
-    assert os.environ["CPIG_TEST_XLA_LEVEL_GIVEN"] == "1" or level == ["--xla_backend_optimization_level=0"]
+    assert fast_compile.level_given() or level == ["--xla_backend_optimization_level=0"]
