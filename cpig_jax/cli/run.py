@@ -568,7 +568,7 @@ class ChunkLog:
                 ) from None
         self.rows += new_rows
         step = int(metrics["env_steps"][0])
-        compiled = chunk in (self.first_chunk, cfg.warmup_chunks)  # the first warm-up / learning chunk here
+        compiled = chunk == self.first_chunk  # warm-up and learning chunks are one program
         last = chunk == cfg.n_chunks - 1
         self.progress.update(step, eval_text(new_rows, spec.sweep_keys), force=last, compiled=compiled)
         return step, wall

@@ -142,9 +142,8 @@ def sharded_trainer(trainer: Trainer, mesh: Mesh) -> Trainer:
     init_jit = jax.jit(run_vmap(trainer.init), in_shardings=runs, out_shardings=runs)
     chunk_jit = jax.jit(
         run_vmap(trainer.train_chunk, in_axes=(0, None)),
-        static_argnums=1,
         donate_argnums=0,
-        in_shardings=runs,
+        in_shardings=(runs, NamedSharding(mesh, PartitionSpec())),  # the state; `learn`, one value for all
         out_shardings=runs,
     )
 

@@ -179,13 +179,16 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
             hparams=hparams,
         )
 
-    def behaviour_actions(state: TrainState, key: jax.Array, learn: bool) -> jax.Array:
-        """Exploring policy actions of every training env, or uniform random ones in warm-up chunks."""
-        if learn:
-            return acting.act(state.learner, state.rollout, key, state.hparams, True)
-        return jax.vmap(env.random_actions)(jax.random.split(key, n_envs))
+    def behaviour_actions(state: TrainState, key: jax.Array, learn: jax.Array) -> jax.Array:
+        """Exploring policy actions of every training env, or uniform random ones in warm-up chunks. Both
+        are computed from the same key and one is selected (no conditional: a few kernels of random
+        actions per learning iteration, the policy's acting per warm-up one), so the warm-up and the
+        learning chunks are one program (`train_chunk`)."""
+        policy = acting.act(state.learner, state.rollout, key, state.hparams, True)
+        uniform = jax.vmap(env.random_actions)(jax.random.split(key, n_envs))
+        return jnp.where(learn, policy, uniform)
 
-    def train_step(state: TrainState, key: jax.Array, learn: bool):
+    def train_step(state: TrainState, key: jax.Array, learn: jax.Array):
         """Act in every training env once and step it; -> (state, rollout before, actions, ts, stats)."""
         act_key, step_key = jax.random.split(key)
         ro = state.rollout
@@ -201,7 +204,7 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         state = state.replace(learner=learner, rollout=rollout, env_steps=state.env_steps + n_envs)
         return state, ro, actions, ts, stats
 
-    def env_step(state: TrainState, key: jax.Array, learn: bool) -> tuple[TrainState, dict]:
+    def env_step(state: TrainState, key: jax.Array, learn: jax.Array) -> tuple[TrainState, dict]:
         """Act in every training env once and store the transitions (off-policy)."""
         state, ro, actions, ts, stats = train_step(state, key, learn)
         transition = Transition(
@@ -214,7 +217,7 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         )
         return state.replace(buffer=buffer.add(state.buffer, transition, state.hparams.gamma)), stats
 
-    def collect_step(state: TrainState, key: jax.Array, learn: bool) -> tuple[TrainState, tuple]:
+    def collect_step(state: TrainState, key: jax.Array, learn: jax.Array) -> tuple[TrainState, tuple]:
         """Act in every training env once and return the transition (on-policy)."""
         state, ro, actions, ts, stats = train_step(state, key, learn)
         transition = Trajectory(
@@ -230,45 +233,58 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         )
         return state, (transition, stats)
 
-    def learn_step(state: TrainState, key: jax.Array) -> tuple[TrainState, dict]:
+    def learn_step(learner: Any, buf: BufferState, hp: HParams, key: jax.Array) -> tuple[Any, dict]:
         # The buffer does not change during an iteration's updates, so every update's batch is drawn up front
         # in one vmapped sample (one set of gathers instead of updates_per_step sequential ones); the keys are
         # those the update loop would have split, so the batches are the same.
         sample_keys, update_keys = jnp.moveaxis(
             jax.vmap(jax.random.split)(jax.random.split(key, config.updates_per_step)), 1, 0
         )
-        gamma = state.hparams.gamma
-        batches = jax.vmap(lambda k: buffer.sample(state.buffer, k, config.batch_size, gamma))(sample_keys)
+        batches = jax.vmap(lambda k: buffer.sample(buf, k, config.batch_size, hp.gamma))(sample_keys)
 
         def one_update(learner, xs):
             batch, update_key = xs
-            return algo.update(learner, batch, update_key, state.hparams)
+            return algo.update(learner, batch, update_key, hp)
 
-        learner, metrics = jax.lax.scan(one_update, state.learner, (batches, update_keys))
-        return state.replace(learner=learner), jax.tree.map(jnp.mean, metrics)
+        learner, metrics = jax.lax.scan(one_update, learner, (batches, update_keys))
+        return learner, {**no_metrics(), **jax.tree.map(jnp.mean, metrics)}
 
-    def off_policy_iteration(state: TrainState, learn: bool) -> tuple[TrainState, dict]:
+    def no_metrics() -> dict:
+        """Zeros for every metric the algorithm names (the behaviour metrics too: a chunk's own
+        `behaviour_metrics` replace them), so both branches of an iteration's update give the same keys."""
+        return {k: jnp.zeros(()) for k in algo.metric_names}
+
+    def no_update(learner: Any, *_) -> tuple[Any, dict]:
+        """A warm-up iteration's learner and metrics: unchanged, zeros."""
+        return learner, no_metrics()
+
+    def off_policy_iteration(state: TrainState, learn: jax.Array) -> tuple[TrainState, dict]:
         key, env_key, learn_key = jax.random.split(state.key, 3)
         state, stats = env_step(state.replace(key=key), env_key, learn)
-        if learn:
-            state, metrics = learn_step(state, learn_key)
-        else:
-            metrics = {k: jnp.zeros(()) for k in algo.metric_names}
-        return state, {**stats, **metrics}
+        # A conditional, not a static switch, so that warm-up and learning chunks are one compiled program;
+        # its operands are the learner and the (read-only) buffer, and only the learner comes back, so the
+        # buffer is never copied. `learn` is one value for every seed (not vmapped): a real conditional.
+        learner, metrics = jax.lax.cond(
+            learn, learn_step, no_update, state.learner, state.buffer, state.hparams, learn_key
+        )
+        return state.replace(learner=learner), {**stats, **metrics}
 
-    def on_policy_iteration(state: TrainState, learn: bool) -> tuple[TrainState, dict]:
+    def on_policy_iteration(state: TrainState, learn: jax.Array) -> tuple[TrainState, dict]:
         key, env_key, learn_key = jax.random.split(state.key, 3)
         step_keys = jax.random.split(env_key, algo.rollout_length)
         state, (trajectory, stats) = jax.lax.scan(
             lambda s, k: collect_step(s, k, learn), state.replace(key=key), step_keys
         )
         stats = jax.tree.map(jnp.sum, stats)  # episode counts and sums over the whole rollout
-        if learn:
-            learner, metrics = algo.update_rollout(state.learner, trajectory, learn_key, state.hparams)
-            state = state.replace(learner=learner)
-        else:
-            metrics = {k: jnp.zeros(()) for k in algo.metric_names}
-        return state, {**stats, **metrics}
+
+        def update_rollout(learner, trajectory, hp, key):
+            learner, metrics = algo.update_rollout(learner, trajectory, key, hp)
+            return learner, {**no_metrics(), **metrics}
+
+        learner, metrics = jax.lax.cond(
+            learn, update_rollout, no_update, state.learner, trajectory, state.hparams, learn_key
+        )
+        return state.replace(learner=learner), {**stats, **metrics}
 
     iteration = on_policy_iteration if on_policy else off_policy_iteration
 
@@ -303,7 +319,11 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         batch = buffer.sample(state.buffer, sample_key, BEHAVIOUR_STATES, state.hparams.gamma)
         return algo.behaviour_metrics(state.learner, batch, metric_key, state.hparams)
 
-    def train_chunk(state: TrainState, learn: bool = True) -> tuple[TrainState, dict]:
+    def train_chunk(state: TrainState, learn: jax.Array | bool = True) -> tuple[TrainState, dict]:
+        """`learn` False: a warm-up chunk (uniform random actions, no update). It is traced, one program for
+        both kinds of chunk: one compile per run instead of two (the warm-up program was most of a
+        learning program's: the env step, the buffer write, the evaluation)."""
+        learn = jnp.asarray(learn, bool)
         state, per_iter = jax.lax.scan(
             lambda s, _: iteration(s, learn), state, None, length=config.iters_per_chunk
         )
@@ -318,15 +338,17 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
                 episodes > 0, jnp.sum(per_iter.pop(f"info_{k}_sum")) / denom, jnp.nan
             )
         metrics.update({k: jnp.mean(v) for k, v in per_iter.items()})
-        if learn and algo.behaviour_metrics is not None:
-            metrics.update(behaviour_metrics(state))
+        if algo.behaviour_metrics is not None:
+            shapes = jax.eval_shape(behaviour_metrics, state)
+            zeros = lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
+            metrics.update(jax.lax.cond(learn, behaviour_metrics, zeros, state))
         key, eval_key = jax.random.split(state.key)
         metrics.update(evaluate(state, eval_key))
         metrics["env_steps"] = state.env_steps
         return state.replace(key=key), metrics
 
     init_batch = jax.jit(run_vmap(init))
-    train_chunk_batch = jax.jit(run_vmap(train_chunk, in_axes=(0, None)), static_argnums=1, donate_argnums=0)
+    train_chunk_batch = jax.jit(run_vmap(train_chunk, in_axes=(0, None)), donate_argnums=0)
     return Trainer(
         config,
         env,

@@ -106,14 +106,14 @@ def test_push_history_restarts_on_new_episode():
 
 
 def test_a_training_chunk_compiles_once_per_program():
-    """Brax's re-trace check with chex: the first warm-up and learning chunks trace the env a fixed number of
-    times, and later chunks, other seeds or another sweep point of the same program never again. A retrace
-    (a dtype or structure that drifts between chunks, a Python value baked in) would recompile every chunk.
-    The env calls its physics hooks through jitted copies (`MultiAgentEnv.jit_step_state`), so every call
-    site in both programs shares one trace of each; its observation hook is traced at each call site. The
-    programs vmap over the runs under a named axis (`algos.base.run_vmap`), and a jitted hook called both
-    inside and outside that vmap is traced once in each: `reset_state` also by `make_trainer`'s probe of the
-    env's info keys."""
+    """Brax's re-trace check with chex: the first warm-up and learning chunks (one program: `learn` is
+    traced) trace the env a fixed number of times, and later chunks, other seeds or another sweep point of
+    the same program never again. A retrace (a dtype or structure that drifts between chunks, a Python value
+    baked in) would recompile every chunk. The env calls its physics hooks through jitted copies
+    (`MultiAgentEnv.jit_step_state`), so every call site in the program shares one trace of each; its
+    observation hook is traced at each call site. The program vmaps over the runs under a named axis
+    (`algos.base.run_vmap`), and a jitted hook called both inside and outside that vmap is traced once in
+    each: `reset_state` also by `make_trainer`'s probe of the env's info keys."""
     import chex
 
     class CountedToy(ToyEnv):
@@ -129,10 +129,10 @@ def test_a_training_chunk_compiles_once_per_program():
         hook.__name__ = hook.__qualname__ = f"counted_{name}"  # chex keeps its counts by function name
         return hook
 
-    # measured: 1 trace of the step hook and 2 of the reset hook (see above); 12 of the observation hook
-    # (observe's call sites in reset and step, traced by init, the training step and the evaluation of both
-    # programs)
-    LIMITS = {"step_state": 1, "reset_state": 2, "agent_obs": 12}
+    # measured: 1 trace of the step hook and 2 of the reset hook (see above); 7 of the observation hook
+    # (observe's call sites in reset and step, traced by init, the training step and the evaluation of the
+    # one chunk program: warm-up and learning chunks share it, 12 when they were two programs)
+    LIMITS = {"step_state": 1, "reset_state": 2, "agent_obs": 7}
     for name in traces:
         setattr(CountedToy, name, chex.assert_max_traces(counted(name), n=LIMITS[name]))
     trainer = make_trainer(Config(**TINY), CountedToy(episode_length=5))
@@ -140,6 +140,7 @@ def test_a_training_chunk_compiles_once_per_program():
     state, _ = run_chunks(trainer, [0, 1], [make_hparams(config)] * 2, (False, True))
     first = dict(traces)
     assert first == LIMITS
+    assert trainer.train_chunk_batch._cache_size() == 1  # a warm-up and a learning chunk: one program
     for _ in range(2):
         state, _ = trainer.train_chunk_batch(state, True)
     other = trainer.init_batch(seed_keys([5, 6]), stack_hparams([make_hparams(config, actor_lr=1e-3)] * 2))
