@@ -140,10 +140,13 @@ def sharded_trainer(trainer: Trainer, mesh: Mesh) -> Trainer:
     """
     runs = run_sharding(mesh)
     init_jit = jax.jit(run_vmap(trainer.init), in_shardings=runs, out_shardings=runs)
+    # the state, and (off-policy, where it is traced: cpig_jax.core.trainer) `learn`, one value for all
+    static = trainer.config.on_policy
     chunk_jit = jax.jit(
         run_vmap(trainer.train_chunk, in_axes=(0, None)),
+        static_argnums=(1,) if static else (),
         donate_argnums=0,
-        in_shardings=(runs, NamedSharding(mesh, PartitionSpec())),  # the state; `learn`, one value for all
+        in_shardings=runs if static else (runs, NamedSharding(mesh, PartitionSpec())),
         out_shardings=runs,
     )
 

@@ -179,14 +179,16 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
             hparams=hparams,
         )
 
-    def behaviour_actions(state: TrainState, key: jax.Array, learn: jax.Array) -> jax.Array:
-        """Exploring policy actions of every training env, or uniform random ones in warm-up chunks. Both
-        are computed from the same key and one is selected (no conditional: a few kernels of random
-        actions per learning iteration, the policy's acting per warm-up one), so the warm-up and the
-        learning chunks are one program (`train_chunk`)."""
+    def behaviour_actions(state: TrainState, key: jax.Array, learn: jax.Array | bool) -> jax.Array:
+        """Exploring policy actions of every training env, or uniform random ones in warm-up chunks. With a
+        traced `learn` (off-policy) both are computed from the same key and one is selected (no
+        conditional: a few kernels of random actions per learning iteration, the policy's acting per
+        warm-up one), so the warm-up and the learning chunks are one program (`train_chunk`)."""
+        uniform = lambda: jax.vmap(env.random_actions)(jax.random.split(key, n_envs))  # noqa: E731
+        if isinstance(learn, bool) and not learn:
+            return uniform()
         policy = acting.act(state.learner, state.rollout, key, state.hparams, True)
-        uniform = jax.vmap(env.random_actions)(jax.random.split(key, n_envs))
-        return jnp.where(learn, policy, uniform)
+        return policy if isinstance(learn, bool) else jnp.where(learn, policy, uniform())
 
     def train_step(state: TrainState, key: jax.Array, learn: jax.Array):
         """Act in every training env once and step it; -> (state, rollout before, actions, ts, stats)."""
@@ -276,15 +278,12 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
             lambda s, k: collect_step(s, k, learn), state.replace(key=key), step_keys
         )
         stats = jax.tree.map(jnp.sum, stats)  # episode counts and sums over the whole rollout
-
-        def update_rollout(learner, trajectory, hp, key):
-            learner, metrics = algo.update_rollout(learner, trajectory, key, hp)
-            return learner, {**no_metrics(), **metrics}
-
-        learner, metrics = jax.lax.cond(
-            learn, update_rollout, no_update, state.learner, trajectory, state.hparams, learn_key
-        )
-        return state.replace(learner=learner), {**stats, **metrics}
+        if learn:  # static here: an on-policy run has no warm-up chunk, so it compiles one program anyway
+            learner, metrics = algo.update_rollout(state.learner, trajectory, learn_key, state.hparams)
+            state = state.replace(learner=learner)
+        else:
+            metrics = no_metrics()
+        return state, {**stats, **metrics}
 
     iteration = on_policy_iteration if on_policy else off_policy_iteration
 
@@ -320,10 +319,11 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         return algo.behaviour_metrics(state.learner, batch, metric_key, state.hparams)
 
     def train_chunk(state: TrainState, learn: jax.Array | bool = True) -> tuple[TrainState, dict]:
-        """`learn` False: a warm-up chunk (uniform random actions, no update). It is traced, one program for
-        both kinds of chunk: one compile per run instead of two (the warm-up program was most of a
-        learning program's: the env step, the buffer write, the evaluation)."""
-        learn = jnp.asarray(learn, bool)
+        """`learn` False: a warm-up chunk (uniform random actions, no update). Off-policy it is traced, one
+        program for both kinds of chunk: one compile per run instead of two (the warm-up program was most
+        of a learning program's: the env step, the buffer write, the evaluation)."""
+        if not on_policy:
+            learn = jnp.asarray(learn, bool)
         state, per_iter = jax.lax.scan(
             lambda s, _: iteration(s, learn), state, None, length=config.iters_per_chunk
         )
@@ -339,16 +339,24 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
             )
         metrics.update({k: jnp.mean(v) for k, v in per_iter.items()})
         if algo.behaviour_metrics is not None:
-            shapes = jax.eval_shape(behaviour_metrics, state)
-            zeros = lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
-            metrics.update(jax.lax.cond(learn, behaviour_metrics, zeros, state))
+            if isinstance(learn, bool):
+                metrics.update(behaviour_metrics(state) if learn else {})
+            else:
+                shapes = jax.eval_shape(behaviour_metrics, state)
+                zeros = lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
+                metrics.update(jax.lax.cond(learn, behaviour_metrics, zeros, state))
         key, eval_key = jax.random.split(state.key)
         metrics.update(evaluate(state, eval_key))
         metrics["env_steps"] = state.env_steps
         return state.replace(key=key), metrics
 
     init_batch = jax.jit(run_vmap(init))
-    train_chunk_batch = jax.jit(run_vmap(train_chunk, in_axes=(0, None)), donate_argnums=0)
+    # `learn` traced for off-policy algorithms (one program for warm-up and learning chunks), static for
+    # on-policy ones, whose update stays outside any conditional (MAPPO's and MAT's programs as before)
+    static = (1,) if on_policy else ()
+    train_chunk_batch = jax.jit(
+        run_vmap(train_chunk, in_axes=(0, None)), static_argnums=static, donate_argnums=0
+    )
     return Trainer(
         config,
         env,
