@@ -271,7 +271,7 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         )
         return state.replace(learner=learner), {**stats, **metrics}
 
-    def on_policy_iteration(state: TrainState, learn: jax.Array) -> tuple[TrainState, dict]:
+    def on_policy_iteration(state: TrainState, learn: bool) -> tuple[TrainState, dict]:
         key, env_key, learn_key = jax.random.split(state.key, 3)
         step_keys = jax.random.split(env_key, algo.rollout_length)
         state, (trajectory, stats) = jax.lax.scan(
