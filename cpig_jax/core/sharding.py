@@ -32,7 +32,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from cpig_jax.algos.base import run_vmap
-from cpig_jax.core.trainer import Trainer
+from cpig_jax.core.trainer import Trainer, learn_is_static
 
 RUN_AXIS = "runs"
 
@@ -140,8 +140,8 @@ def sharded_trainer(trainer: Trainer, mesh: Mesh) -> Trainer:
     """
     runs = run_sharding(mesh)
     init_jit = jax.jit(run_vmap(trainer.init), in_shardings=runs, out_shardings=runs)
-    # the state, and (off-policy, where it is traced: cpig_jax.core.trainer) `learn`, one value for all
-    static = trainer.config.on_policy
+    # the state, and (where it is traced) `learn`, one value for all
+    static = learn_is_static(trainer.config)
     chunk_jit = jax.jit(
         run_vmap(trainer.train_chunk, in_axes=(0, None)),
         static_argnums=(1,) if static else (),

@@ -149,6 +149,13 @@ def make_acting(algo: Algorithm, env: MultiAgentEnv, history_len: int) -> Acting
     return Acting(reset, act, step)
 
 
+def learn_is_static(config: Config) -> bool:
+    """Whether `train_chunk`'s `learn` is a static argument: for on-policy algorithms, which have no warm-up
+    chunk (one program anyway) and keep their update outside any conditional; off-policy ones trace it, so
+    their warm-up and learning chunks are one compiled program. `make_trainer` and `sharding` jit by it."""
+    return config.on_policy
+
+
 def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
     """The training program of one run (`Trainer`: init, train_chunk, evaluate, batched jitted versions).
 
@@ -190,7 +197,7 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         policy = acting.act(state.learner, state.rollout, key, state.hparams, True)
         return policy if isinstance(learn, bool) else jnp.where(learn, policy, uniform())
 
-    def train_step(state: TrainState, key: jax.Array, learn: jax.Array):
+    def train_step(state: TrainState, key: jax.Array, learn: jax.Array | bool):
         """Act in every training env once and step it; -> (state, rollout before, actions, ts, stats)."""
         act_key, step_key = jax.random.split(key)
         ro = state.rollout
@@ -206,7 +213,7 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         state = state.replace(learner=learner, rollout=rollout, env_steps=state.env_steps + n_envs)
         return state, ro, actions, ts, stats
 
-    def env_step(state: TrainState, key: jax.Array, learn: jax.Array) -> tuple[TrainState, dict]:
+    def env_step(state: TrainState, key: jax.Array, learn: jax.Array | bool) -> tuple[TrainState, dict]:
         """Act in every training env once and store the transitions (off-policy)."""
         state, ro, actions, ts, stats = train_step(state, key, learn)
         transition = Transition(
@@ -219,7 +226,7 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         )
         return state.replace(buffer=buffer.add(state.buffer, transition, state.hparams.gamma)), stats
 
-    def collect_step(state: TrainState, key: jax.Array, learn: jax.Array) -> tuple[TrainState, tuple]:
+    def collect_step(state: TrainState, key: jax.Array, learn: jax.Array | bool) -> tuple[TrainState, tuple]:
         """Act in every training env once and return the transition (on-policy)."""
         state, ro, actions, ts, stats = train_step(state, key, learn)
         transition = Trajectory(
@@ -322,7 +329,7 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         """`learn` False: a warm-up chunk (uniform random actions, no update). Off-policy it is traced, one
         program for both kinds of chunk: one compile per run instead of two (the warm-up program was most
         of a learning program's: the env step, the buffer write, the evaluation)."""
-        if not on_policy:
+        if not learn_is_static(config):
             learn = jnp.asarray(learn, bool)
         state, per_iter = jax.lax.scan(
             lambda s, _: iteration(s, learn), state, None, length=config.iters_per_chunk
@@ -351,11 +358,10 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
         return state.replace(key=key), metrics
 
     init_batch = jax.jit(run_vmap(init))
-    # `learn` traced for off-policy algorithms (one program for warm-up and learning chunks), static for
-    # on-policy ones, whose update stays outside any conditional (MAPPO's and MAT's programs as before)
-    static = (1,) if on_policy else ()
     train_chunk_batch = jax.jit(
-        run_vmap(train_chunk, in_axes=(0, None)), static_argnums=static, donate_argnums=0
+        run_vmap(train_chunk, in_axes=(0, None)),
+        static_argnums=(1,) if learn_is_static(config) else (),
+        donate_argnums=0,
     )
     return Trainer(
         config,
