@@ -354,10 +354,12 @@ def main(argv: list[str] | None = None) -> int:
         "--algos": args.algos, "--envs": args.envs, "--seeds": args.seeds, "--first-seed": args.first_seed
     }  # fmt: skip
     preset = with_options(preset, reproduce_options)
-    if args.detach:
+    if args.detach and not args.dry_run:
         return detach(args, argv if argv is not None else sys.argv[1:])
     if args.isolated:
         preset = isolated(preset, args.out)
+    elif args.detach:  # a dry run: the detached child's commands, nothing started or written
+        preset = isolated(preset, run_dir_of(args), seed_cells=False)
     if args.dry_run:
         for job in preset.jobs:
             print(" ".join(job.argv))
@@ -405,18 +407,20 @@ def only_jobs(preset: Preset, names: str) -> Preset:
     return dataclasses.replace(preset, jobs=tuple(job for job in preset.jobs if job.name in wanted))
 
 
-def isolated(preset: Preset, run_dir: Path) -> Preset:
+def isolated(preset: Preset, run_dir: Path, seed_cells: bool = True) -> Preset:
     """The preset with its reproduction jobs writing under `<run_dir>/cells/<results folder>`, seeded with a
-    copy of the committed cells (so that they are skipped, as in the repository)."""
+    copy of the committed cells (so that they are skipped, as in the repository); `seed_cells=False` (a dry
+    run) only rewrites the commands and writes nothing."""
     if len(preset.results) > 1:
         raise SystemExit(f"--detach: a preset with one results folder only, not {preset.results}")
     if not preset.results:
         return preset
     folder = REPO / preset.results[0]
     cells = run_dir / "cells" / folder.name
-    if folder.is_dir() and not cells.exists():
-        shutil.copytree(folder, cells)
-    cells.mkdir(parents=True, exist_ok=True)
+    if seed_cells:
+        if folder.is_dir() and not cells.exists():
+            shutil.copytree(folder, cells)
+        cells.mkdir(parents=True, exist_ok=True)
     jobs = [
         dataclasses.replace(job, argv=(*job.argv, "--out", str(cells))) if job.budgeted else job
         for job in preset.jobs
@@ -424,10 +428,15 @@ def isolated(preset: Preset, run_dir: Path) -> Preset:
     return dataclasses.replace(preset, jobs=tuple(jobs))
 
 
+def run_dir_of(args: argparse.Namespace) -> Path:
+    """A detached run's folder: `--run-dir`, else /tmp/device_run/PRESET."""
+    return args.run_dir or Path("/tmp/device_run") / args.preset
+
+
 def detach(args: argparse.Namespace, argv: list[str]) -> int:
     """Start this preset again in a new process session (`--isolated`, outputs in the run folder) and
     return: the run outlives the device command that started it."""
-    run_dir = args.run_dir or Path("/tmp/device_run") / args.preset
+    run_dir = run_dir_of(args)
     if (run_dir / "driver.log").exists() and not (run_dir / "summary.md").exists():
         raise SystemExit(f"--detach: {run_dir} holds an unfinished run; collect it or pass --run-dir")
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -145,3 +145,14 @@ def test_a_seed_part_of_one_job_reaches_only_that_reproduction_job():
         bad.returncode == 1
         and "navigaton: not a job of this preset; its jobs: navigation, reference" in bad.stderr
     )
+
+
+def test_a_dry_run_of_detach_shows_the_child_commands_and_starts_nothing(tmp_path):
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, "experiments/device_run.py", "table1-sparse-mpe", "--dry-run", "--detach"]
+    cmd += ["--jobs", "reference", "--algos", "cpig", "--seeds", "1", "--first-seed", "1"]
+    cmd += ["--run-dir", str(run_dir)]
+    out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
+    assert "detached" not in out and len(out.splitlines()) == 1
+    assert out.endswith(f"--first-seed 1 --out {run_dir / 'cells' / 'reproduce'}")
+    assert not run_dir.exists()
