@@ -48,6 +48,8 @@ REPO = Path(__file__).resolve().parents[1]
 PY = sys.executable
 REPRODUCE = [PY, "experiments/reproduce.py"]
 NO_MD = ["--no-results-md"]  # RESULTS.md is regenerated on the development machine from the cells
+# cpig_jax.core.settings.MATMUL_PRECISIONS (this script imports nothing of the package; a test checks them)
+MATMUL_PRECISIONS = ("default", "float32", "bfloat16")
 SLOW_FIRST = "cpig,cmaven,hasac,cmae,hatd3,mat,mappo"  # Table I's methods, slowest cells first
 
 
@@ -205,6 +207,22 @@ PRESETS: dict[str, Preset] = {
                 (PY, "experiments/profile_chunk.py", "--env", "navigation", "--algo", "cpig", "--seeds", "2",
                  "--n-envs", "10", "--updates-per-step", "10", "--iters", "20", "--top", "40"),
             ),
+        ),
+        sequential=True,
+    ),
+    "precision": Preset(
+        "the learners' matmul precision against the real loop's iteration (bench.py train: CPIG on dense "
+        "Navigation, 100 iterations of 10 envs x 10 updates, 1 and 5 seeds), one job after the other: "
+        "matmul_precision default (TF32 on the card), float32, bfloat16",
+        tuple(
+            Job(
+                f"train-{precision}",
+                (PY, "experiments/bench.py", "train", "--env", "navigation", "--algos", "cpig",
+                 "--seeds", "1,5", "--n-envs", "10", "--updates-per-step", "10", "--iters", "100",
+                 "--repeats", "3", "--set", f"matmul_precision={precision}",
+                 "--out", f"{{out}}/train-{precision}.md"),
+            )
+            for precision in MATMUL_PRECISIONS
         ),
         sequential=True,
     ),

@@ -6,7 +6,7 @@ Importing this package registers the built-in algorithms (each learner module ca
 for the names it provides: `cpig/learner.py` for CPIG and its variants, which share one learner;
 `harl/hatd3.py`, `harl/hasac.py`, `mappo.py`, `mat.py`, `cmaven/learner.py`, `cmae/learner.py` for the
 baselines).
-`make_algorithm(config, env)` builds `config.algo`.
+`make_algorithm(config, env)` builds `config.algo`, its functions traced under `config.matmul_precision`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from cpig_jax.algos.harl import hasac, hatd3  # noqa: F401
 from cpig_jax.algos import mappo, mat, registry  # noqa: F401
 
 # isort: on
-from cpig_jax.algos.base import Algorithm
+from cpig_jax.algos.base import Algorithm, with_matmul_precision
 from envs.core import MultiAgentEnv
 
 if TYPE_CHECKING:  # a type only: cpig_jax.core.config imports the registry, which imports this package
@@ -40,7 +40,7 @@ def make_algorithm(config: Config, env: MultiAgentEnv) -> Algorithm:
         )
     if not spec.on_policy and algo.update is None:
         raise ValueError(f"algo {config.algo!r}: off-policy but built without `update`")
-    return algo
+    return with_matmul_precision(algo, config.matmul_precision)
 
 
 # registered after the learners they build on, so the order of the first names stays as it was

@@ -91,6 +91,31 @@ def bind_steps(
     return Algorithm(name=name, metric_names=metric_names, rollout_length=rollout_length, **bound)
 
 
+# `matmul_precision` (cpig_jax.core.settings.MATMUL_PRECISIONS) -> what `jax.default_matmul_precision` takes;
+# "default" wraps nothing, so its programs are those without the setting.
+DOT_PRECISION = {"float32": "float32", "bfloat16": "BF16_BF16_F32"}
+
+
+def with_matmul_precision(algo: Algorithm, precision: str) -> Algorithm:
+    """`algo` with every function traced under `jax.default_matmul_precision` of `precision`: JAX reads it
+    when a matmul is traced (its transposes in the backward pass keep it), so every network pass of the
+    learner's steps gets it, inside any program that calls them, and nothing else (the env's physics)."""
+    if precision == "default":
+        return algo
+    dot_precision = DOT_PRECISION[precision]
+
+    def wrap(f: Callable) -> Callable:
+        @functools.wraps(f)
+        def under_precision(*args: Any, **kwargs: Any) -> Any:
+            with jax.default_matmul_precision(dot_precision):
+                return f(*args, **kwargs)
+
+        return under_precision
+
+    fields = {k: wrap(v) for k, v in algo._asdict().items() if callable(v)}
+    return algo._replace(**fields)
+
+
 def env_sizes(env: Any) -> dict[str, Any]:
     """The env's sizes and action mask, as the learners' networks tuples hold them (`**env_sizes(env)`)."""
     return dict(

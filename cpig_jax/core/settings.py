@@ -22,6 +22,10 @@ SELECTIONS = (
     "argmax",
     "softmax",
 )  # candidate-selection rules (cpig_jax.algos.cpig.policies.select_candidate)
+# The learners' matmul precision (`matmul_precision`; `cpig_jax.algos.make_algorithm` applies it): JAX's
+# default (TF32 tensor cores for float32 on recent NVIDIA GPUs, float32 on CPU), float32 throughout, or
+# bfloat16 inputs with float32 accumulation (a choice: the reference implementations use float32/TF32).
+MATMUL_PRECISIONS = ("default", "float32", "bfloat16")
 
 
 class ConfigError(ValueError):
@@ -122,6 +126,8 @@ class SharedFields:
     gamma: float = 0.99  # discount; always traced (the buffer's returns-to-go use it)
     tau: float = 0.005  # polyak rate of the critic targets
     exploration_noise: float = 0.1  # std of Gaussian noise added to training actions (choice)
+    # precision of the learners' matmuls (MATMUL_PRECISIONS; the envs' physics keep JAX's default)
+    matmul_precision: str = "default"
 
 
 SHARED_FIELD_NAMES = tuple(f.name for f in dataclasses.fields(SharedFields))

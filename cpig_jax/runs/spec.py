@@ -50,8 +50,9 @@ FLAG_FIELDS = {
     "eval_every": "eval_every",
     "eval_episodes": "eval_episodes",
 }
-# Fields that do not change what a chunk computes, so a resumed run may change them (--steps extends a run).
-HASH_EXEMPT = ("total_steps",)
+# Fields that do not change what the training state means, so a resumed run may change them: --steps
+# extends a run; the matmul precision moves the rounding only, as another device does.
+HASH_EXEMPT = ("total_steps", "matmul_precision")
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")
 

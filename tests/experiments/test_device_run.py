@@ -156,3 +156,13 @@ def test_a_dry_run_of_detach_shows_the_child_commands_and_starts_nothing(tmp_pat
     assert "detached" not in out and len(out.splitlines()) == 1
     assert out.endswith(f"--first-seed 1 --out {run_dir / 'cells' / 'reproduce'}")
     assert not run_dir.exists()
+
+
+def test_the_precision_preset_times_every_matmul_precision_one_after_the_other():
+    from cpig_jax.core.settings import MATMUL_PRECISIONS
+
+    preset = device_run.PRESETS["precision"]
+    assert device_run.MATMUL_PRECISIONS == MATMUL_PRECISIONS and preset.sequential
+    assert [j.name for j in preset.jobs] == [f"train-{p}" for p in MATMUL_PRECISIONS]
+    for job, precision in zip(preset.jobs, MATMUL_PRECISIONS, strict=True):
+        assert f"matmul_precision={precision}" in job.argv and f"{{out}}/train-{precision}.md" in job.argv
