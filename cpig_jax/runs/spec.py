@@ -50,8 +50,8 @@ FLAG_FIELDS = {
     "eval_every": "eval_every",
     "eval_episodes": "eval_episodes",
 }
-# Fields that do not change what the training state means, so a resumed run may change them: --steps
-# extends a run; the matmul precision moves the rounding only, as another device does.
+# Fields a checkpoint's identity leaves out: --steps may extend a run on resume; the matmul precision moves
+# the rounding only (as another device does), and checkpoints written before it existed still resume.
 HASH_EXEMPT = ("total_steps", "matmul_precision")
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")

@@ -82,7 +82,7 @@ def test_an_unknown_precision_is_refused_naming_the_allowed_ones():
         validate(Config(matmul_precision="fp16"))
 
 
-def test_a_checkpoint_may_be_resumed_under_another_precision():
+def test_a_checkpoints_identity_leaves_the_precision_out():
     default = RunSpec(validate(Config()), ())
     bf16 = RunSpec(validate(Config(matmul_precision="bfloat16")), ())
     assert identity_of(default) == identity_of(bf16)
