@@ -147,20 +147,21 @@ PRESETS: dict[str, Preset] = {
         ),
     ),
     "speed": Preset(
-        "bench.py time section 1 rows (Navigation, HalfCheetah 2x3; HATD3, CPIG, MAT, CMAVEN, CMAE; 1 and 5 "
-        "seeds), then the real run's throughput (CPIG, sparse Navigation, 5 seeds, 100k steps); one job "
-        "after the other, so that neither timing shares the card",
+        "the real run's throughput (CPIG, sparse Navigation, 5 seeds, 100k steps), then bench.py time "
+        "section 1 rows (Navigation, HalfCheetah 2x3; HATD3, CPIG, MAT, CMAVEN, CMAE; 1 and 5 seeds); one "
+        "job after the other, so that neither timing shares the card; the run first, as the bench rows "
+        "alone can take more than the default budget",
         (
+            Job(
+                "run",
+                (PY, "-m", "cpig_jax.run", "--env", "navigation", "--reward", "sparse", "--seeds", "5",
+                 "--steps", "100000", "--out", "/tmp/device_run/navigation"),
+            ),
             Job(
                 "bench",
                 (PY, "experiments/bench.py", "time", "--sections", "1",
                  "--envs", "navigation,halfcheetah_2x3", "--algos", "hatd3,cpig,mat,cmaven,cmae",
                  "--out", "{out}/bench.md"),
-            ),
-            Job(
-                "run",
-                (PY, "-m", "cpig_jax.run", "--env", "navigation", "--reward", "sparse", "--seeds", "5",
-                 "--steps", "100000", "--out", "/tmp/device_run/navigation"),
             ),
         ),
         sequential=True,

@@ -55,11 +55,11 @@ def test_unknown_preset_and_bad_budget_are_refused():
 
 def test_algos_replace_a_bench_jobs_methods_and_leave_jobs_without_the_option_alone():
     preset = device_run.with_options(device_run.PRESETS["speed"], {"--algos": "hatd3,cpig", "--seeds": None})
-    bench, run = (job.argv for job in preset.jobs)
+    run, bench = (job.argv for job in preset.jobs)
     assert bench.count("--algos") == 1 and bench[bench.index("--algos") + 1] == "hatd3,cpig"
     assert "--envs" in bench and bench[bench.index("--envs") + 1] == "navigation,halfcheetah_2x3"
-    assert run == device_run.PRESETS["speed"].jobs[1].argv  # the training command takes no --algos
-    bench = device_run.with_options(device_run.PRESETS["speed"], {"--envs": "halfcheetah_2x3"}).jobs[0].argv
+    assert run == device_run.PRESETS["speed"].jobs[0].argv  # the training command takes no --algos
+    bench = device_run.with_options(device_run.PRESETS["speed"], {"--envs": "halfcheetah_2x3"}).jobs[1].argv
     assert bench.count("--envs") == 1 and bench[bench.index("--envs") + 1] == "halfcheetah_2x3"
 
 
