@@ -40,6 +40,10 @@ def make_algorithm(config: Config, env: MultiAgentEnv) -> Algorithm:
         )
     if not spec.on_policy and algo.update is None:
         raise ValueError(f"algo {config.algo!r}: off-policy but built without `update`")
+    if spec.on_policy and algo.behaviour_metrics is not None:
+        raise ValueError(
+            f"algo {config.algo!r}: on-policy but built with `behaviour_metrics` (a replay-buffer hook)"
+        )
     return with_matmul_precision(algo, config.matmul_precision)
 
 

@@ -345,13 +345,10 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
                 episodes > 0, jnp.sum(per_iter.pop(f"info_{k}_sum")) / denom, jnp.nan
             )
         metrics.update({k: jnp.mean(v) for k, v in per_iter.items()})
-        if algo.behaviour_metrics is not None:
-            if isinstance(learn, bool):
-                metrics.update(behaviour_metrics(state) if learn else {})
-            else:
-                shapes = jax.eval_shape(behaviour_metrics, state)
-                zeros = lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
-                metrics.update(jax.lax.cond(learn, behaviour_metrics, zeros, state))
+        if algo.behaviour_metrics is not None:  # off-policy only (make_algorithm): `learn` is traced here
+            shapes = jax.eval_shape(behaviour_metrics, state)
+            zeros = lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
+            metrics.update(jax.lax.cond(learn, behaviour_metrics, zeros, state))
         key, eval_key = jax.random.split(state.key)
         metrics.update(evaluate(state, eval_key))
         metrics["env_steps"] = state.env_steps
