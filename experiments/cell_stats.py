@@ -31,7 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments.reproduce_report import read_cell  # noqa: E402
+from cpig_jax.runs import outputs  # noqa: E402
+from experiments.reproduce_report import read_cell, sweep_keys_of  # noqa: E402
 
 GOAL_COLUMNS = ("eval_agents_at_goal", "eval_covered_landmarks")
 
@@ -50,11 +51,8 @@ class CellStats:
 
 
 def reached(rows: list[dict]) -> int:
-    """The last step every seed of these rows reached."""
-    last: dict[int, int] = {}
-    for r in rows:
-        last[int(r["seed"])] = max(last.get(int(r["seed"]), 0), int(r["step"]))
-    return min(last.values())
+    """The last step every seed of these rows (one sweep point's) reached."""
+    return min(outputs.last_step_by_seed(rows).values())
 
 
 def permutation_p(a: np.ndarray, b: np.ndarray) -> tuple[int, int]:
@@ -72,8 +70,9 @@ def permutation_p(a: np.ndarray, b: np.ndarray) -> tuple[int, int]:
     return hits, count
 
 
-def cell_stats(cell: Path, step: int, last: int, early: int) -> CellStats:
-    rows = [r for r in read_cell(cell, every_step=True) if int(r["step"]) <= step]
+def cell_stats(cell: Path, step: int, last: int, early: int, rows: list[dict] | None = None) -> CellStats:
+    """`cell`'s statistics at the cut `step`, from its metrics.csv rows (read here unless given)."""
+    rows = [r for r in (rows or read_cell(cell, every_step=True)) if int(r["step"]) <= step]
     seeds = tuple(sorted({int(r["seed"]) for r in rows}))
     by_seed = {s: sorted((r for r in rows if int(r["seed"]) == s), key=lambda r: r["step"]) for s in seeds}
     evals = {s: np.array([r["eval_return"] for r in rs], float) for s, rs in by_seed.items()}
@@ -131,15 +130,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--early", type=int, default=500_000, help="the early mean covers the steps up to this")
     args = p.parse_args(argv)
+    if args.last < 1:
+        p.error(f"--last={args.last}: must be >= 1")
+    rows = {}
     for cell in args.cells:
         if not (cell / "metrics.csv").exists():
             p.error(f"{cell}: no metrics.csv there (not a cell directory)")
-    if args.last < 1:
-        p.error(f"--last={args.last}: must be >= 1")
-    step = args.at
-    if step is None:
-        step = min(reached(read_cell(c, every_step=True)) for c in args.cells)
-    print(table([cell_stats(c, step, args.last, args.early) for c in args.cells], args.last, args.early))
+        rows[cell] = read_cell(cell, every_step=True)
+        if rows[cell] and sweep_keys_of(rows[cell]):
+            p.error(
+                f"{cell}: a sweep cell ({', '.join(sweep_keys_of(rows[cell]))}); name one-point cells only"
+            )
+    step = args.at if args.at is not None else min(reached(r) for r in rows.values())
+    stats = [cell_stats(c, step, args.last, args.early, rows[c]) for c in args.cells]
+    print(table(stats, args.last, args.early))
     return 0
 
 

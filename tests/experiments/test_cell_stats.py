@@ -76,3 +76,15 @@ def test_the_reference_comparison_quoted_in_results_md():
     a, b = (cell_stats.cell_stats(c, step, last=50, early=500_000) for c in (ln, hatd3))
     assert (round(float(np.mean(a.last)), 2), round(float(np.mean(b.last)), 2)) == (2.08, 1.13)
     assert cell_stats.permutation_p(a.last, b.last) == (17, 252)
+
+
+def test_a_sweep_cell_is_refused_not_mixed_by_seed(tmp_path, capsys):
+    # two sweep points of seed 0: pooling them by seed would mix two runs into one seed's numbers
+    cell = tmp_path / "sweep"
+    cell.mkdir()
+    lines = ["step,seed,mask_keep_prob,wall_time,eval_return", "1,0,0.2,0.0,1.0", "1,0,0.8,0.0,2.0"]
+    (cell / "metrics.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(SystemExit) as err:
+        cell_stats.main([str(cell)])
+    assert err.value.code == 2
+    assert f"{cell}: a sweep cell (mask_keep_prob); name one-point cells only" in capsys.readouterr().err
