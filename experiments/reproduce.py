@@ -392,6 +392,7 @@ def merge_part(part: Cell, scale: Scale) -> None:
     versions), cell.json (every part's sessions) and a log.txt naming the parts' logs. The part's
     metrics.csv and curve.png are then removed (the cell holds its rows: each row stored once)."""
     from cpig_jax.runs import outputs
+    from cpig_jax.runs import spec as run_spec
 
     whole, src = part.whole, part.dir
     part_config = json.loads((src / "config.json").read_text())
@@ -399,7 +400,12 @@ def merge_part(part: Cell, scale: Scale) -> None:
     new_seeds = set(part_config["seeds"])
     if (whole / "metrics.csv").exists():
         whole_config = json.loads((whole / "config.json").read_text())
-        mine, theirs = part_config["config"], whole_config["config"]
+        # Both through the current Config: a field the older one lacks (added since) counts at its default,
+        # the behaviour it was added with (e.g. matmul_precision "default": the same programs as before it).
+        mine, theirs = (
+            run_spec.config_to_json(run_spec.config_from_json(c["config"]))
+            for c in (part_config, whole_config)
+        )
         differ = sorted(
             k for k in {*mine, *theirs} if k not in ("seed", "n_seeds") and mine.get(k) != theirs.get(k)
         )

@@ -403,3 +403,30 @@ def test_a_seed_part_with_other_settings_is_not_merged(tmp_path):
     with pytest.raises(SystemExit, match="differs from the cell in actor_lr"):
         reproduce.merge_part(cell("seeds_1-1", 1), scale)
     assert [r["seed"] for r in rr.read_cell(whole)] == [0]
+
+
+@pytest.mark.parametrize("precision, merges", [("default", True), ("bfloat16", False)])
+def test_a_field_an_older_cell_lacks_counts_at_its_default(tmp_path, precision, merges):
+    # A cell written before `matmul_precision` existed has no such key; a part made since carries it. At the
+    # field's default the part computes what the cell's code did and merges; any other value is refused.
+    whole = tmp_path / "table1" / "navigation-sparse-cpig"
+    for name, seed, extra in (("seeds_0-0", 0, {}), ("seeds_1-1", 1, {"matmul_precision": precision})):
+        part = whole / name
+        write_metrics(part, [(100, seed, 1.0, 0)])
+        config = {"config": {"seed": seed, "n_seeds": 1, **extra}, "sweep": {}, "seeds": [seed]}
+        (part / "config.json").write_text(json.dumps({**config, "runs": [{"seed": seed}], "command": []}))
+        (part / "cell.json").write_text(
+            json.dumps({"device": "cpu (cpu)", "platform": "cpu", "device_kind": "cpu", "sessions": []})
+        )
+    cell = lambda name, seed: reproduce.Cell(  # noqa: E731
+        "table1", "navigation", "cpig", "sparse", 100, whole / name, whole=whole, first_seed=seed
+    )
+    scale = reproduce.SCALES["paper"]
+    reproduce.merge_part(cell("seeds_0-0", 0), scale)
+    if merges:
+        reproduce.merge_part(cell("seeds_1-1", 1), scale)
+        assert sorted(r["seed"] for r in rr.read_cell(whole)) == [0, 1]
+    else:
+        with pytest.raises(SystemExit, match="differs from the cell in matmul_precision"):
+            reproduce.merge_part(cell("seeds_1-1", 1), scale)
+        assert [r["seed"] for r in rr.read_cell(whole)] == [0]
