@@ -13,7 +13,8 @@ training length. Per cell, from metrics.csv alone (team-mean returns, as trained
 - `at goal` / `covered`: the last K evaluations' mean `eval_agents_at_goal` (Reference) or
   `eval_covered_landmarks` (Navigation), where the cell has the column;
 - `early`: each seed's mean evaluation over the steps up to `--early`, mean over seeds;
-- `max |q_mean|`: the largest |q_mean| any seed logged up to the cut, where the cell has the column;
+- `max |q_mean|`: the largest |q_mean| logged up to the cut, over the cell and per seed (a critic that
+  diverges in one seed and not another shows), where the cell has the column;
 - `p`: against the FIRST cell, the exact one-sided permutation test of the difference of the seeds'
   last-K means (first cell's mean minus this cell's): the share of all ways to split the pooled seed
   values into groups of the two sizes whose difference is at least the observed one.
@@ -47,7 +48,7 @@ class CellStats:
     evaluations: int
     goal: tuple[str, float] | None  # (column, last-K mean over seeds)
     early: float
-    q_max: float | None
+    q_max: np.ndarray | None  # [seeds] each seed's largest |q_mean| up to the cut
 
 
 def reached(rows: list[dict]) -> int:
@@ -89,7 +90,7 @@ def cell_stats(cell: Path, step: int, last: int, early: int, rows: list[dict] | 
         evaluations=int(sum(e.size for e in evals.values())),
         goal=None if goal is None else (goal, float(np.mean(goal_means))),
         early=float(np.mean(early_means)),
-        q_max=float(max(abs(r["q_mean"]) for r in rows)) if q else None,
+        q_max=np.array([max(abs(r["q_mean"]) for r in by_seed[s]) for s in seeds]) if q else None,
     )
 
 
@@ -100,13 +101,13 @@ def table(stats: list[CellStats], last: int, early: int) -> str:
         f"{head.name}'s last-{last} seed means above each other cell's.",
         "",
         f"| cell | seeds | last-{last} mean +- std (seeds) | positive evaluations | at goal / covered "
-        f"(last {last}) | first {early:,} steps | max abs q_mean | p |",
+        f"(last {last}) | first {early:,} steps | max abs q_mean (seeds) | p |",
         "|---|---:|---|---:|---:|---:|---:|---:|",
     ]
     for s in stats:
         seeds = ", ".join(f"{x:.2f}" for x in s.last)
         goal = "-" if s.goal is None else f"{s.goal[1]:.2f}"
-        q = "-" if s.q_max is None else f"{s.q_max:.3g}"
+        q = "-" if s.q_max is None else f"{s.q_max.max():.3g} ({', '.join(f'{x:.3g}' for x in s.q_max)})"
         p = "-"
         if s is not head and len(s.last) and len(head.last):
             hits, count = permutation_p(head.last, s.last)

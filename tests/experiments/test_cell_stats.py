@@ -47,7 +47,7 @@ def test_the_statistics_of_a_hand_made_cell(tmp_path):
     assert (s.positive, s.evaluations) == (3, 6)  # 1, 3 and 2; step 4 is past the cut
     assert s.goal == ("eval_agents_at_goal", pytest.approx(1.0))  # seeds 1.5 and 0.5
     assert s.early == pytest.approx(-0.5)  # step 1 only: -1 and 0
-    assert s.q_max == 7.0  # |-7|; the 50 of step 4 is past the cut
+    np.testing.assert_array_equal(s.q_max, [7.0, 3.0])  # seed 0 |-7| (its 50 at step 4 is past the cut)
 
 
 def test_the_table_tests_the_first_cell_against_the_others(tmp_path, capsys):
@@ -57,6 +57,7 @@ def test_the_table_tests_the_first_cell_against_the_others(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| a | 2 | 3.50 +- 0.50 (3.00, 4.00) | 2 / 2 (100%) |" in out
     assert out.rstrip().endswith("| 1/6 = 0.167 |")
+    assert "| 0 (0, 0) | - |" in out  # max |q_mean| of the cell, then per seed
 
 
 def test_a_directory_without_metrics_is_refused(tmp_path, capsys):
