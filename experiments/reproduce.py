@@ -49,6 +49,7 @@ if __package__ in (None, ""):  # `python experiments/reproduce.py`: make the rep
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cpig_jax.algos import registry  # noqa: E402
+from cpig_jax.core.settings import ConfigError  # noqa: E402
 from cpig_jax.runs.spec import own_keys  # noqa: E402
 from envs import returns  # noqa: E402
 from experiments import reproduce_report as rr  # noqa: E402
@@ -402,10 +403,13 @@ def merge_part(part: Cell, scale: Scale) -> None:
         whole_config = json.loads((whole / "config.json").read_text())
         # Both through the current Config: a field the older one lacks (added since) counts at its default,
         # the behaviour it was added with (e.g. matmul_precision "default": the same programs as before it).
-        mine, theirs = (
-            run_spec.config_to_json(run_spec.config_from_json(c["config"]))
-            for c in (part_config, whole_config)
-        )
+        try:
+            mine, theirs = (
+                run_spec.config_to_json(run_spec.config_from_json(c["config"]))
+                for c in (part_config, whole_config)
+            )
+        except ConfigError as error:  # a key this version does not know: the cell or part is another's
+            raise SystemExit(f"{src}: cannot merge into {whole}: {error}") from None
         differ = sorted(
             k for k in {*mine, *theirs} if k not in ("seed", "n_seeds") and mine.get(k) != theirs.get(k)
         )

@@ -405,15 +405,19 @@ def test_a_seed_part_with_other_settings_is_not_merged(tmp_path):
     assert [r["seed"] for r in rr.read_cell(whole)] == [0]
 
 
-@pytest.mark.parametrize("precision, merges", [("default", True), ("bfloat16", False)])
-def test_a_field_an_older_cell_lacks_counts_at_its_default(tmp_path, precision, merges):
+@pytest.mark.parametrize(
+    "extra, merges", [({"matmul_precision": "default"}, True), ({"matmul_precision": "bfloat16"}, False),
+                      ({"no_such_key": 1}, False)]
+)  # fmt: skip
+def test_a_field_an_older_cell_lacks_counts_at_its_default(tmp_path, extra, merges):
     # A cell written before `matmul_precision` existed has no such key; a part made since carries it. At the
-    # field's default the part computes what the cell's code did and merges; any other value is refused.
+    # field's default the part computes what the cell's code did and merges; any other value is refused, and
+    # so is a key this version does not know (by name, without a traceback).
     whole = tmp_path / "table1" / "navigation-sparse-cpig"
-    for name, seed, extra in (("seeds_0-0", 0, {}), ("seeds_1-1", 1, {"matmul_precision": precision})):
+    for name, seed, own in (("seeds_0-0", 0, {}), ("seeds_1-1", 1, extra)):
         part = whole / name
         write_metrics(part, [(100, seed, 1.0, 0)])
-        config = {"config": {"seed": seed, "n_seeds": 1, **extra}, "sweep": {}, "seeds": [seed]}
+        config = {"config": {"seed": seed, "n_seeds": 1, **own}, "sweep": {}, "seeds": [seed]}
         (part / "config.json").write_text(json.dumps({**config, "runs": [{"seed": seed}], "command": []}))
         (part / "cell.json").write_text(
             json.dumps({"device": "cpu (cpu)", "platform": "cpu", "device_kind": "cpu", "sessions": []})
@@ -427,6 +431,10 @@ def test_a_field_an_older_cell_lacks_counts_at_its_default(tmp_path, precision, 
         reproduce.merge_part(cell("seeds_1-1", 1), scale)
         assert sorted(r["seed"] for r in rr.read_cell(whole)) == [0, 1]
     else:
-        with pytest.raises(SystemExit, match="differs from the cell in matmul_precision"):
+        key = next(iter(extra))
+        match = (
+            f"differs from the cell in {key}" if key == "matmul_precision" else f"unknown config key '{key}'"
+        )
+        with pytest.raises(SystemExit, match=match):
             reproduce.merge_part(cell("seeds_1-1", 1), scale)
         assert [r["seed"] for r in rr.read_cell(whole)] == [0]
