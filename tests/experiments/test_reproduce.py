@@ -385,23 +385,34 @@ def test_a_seed_part_stopped_short_is_compared_at_the_step_every_seed_reached(tm
         reproduce.merge_part(rerun, reproduce.SCALES["paper"])
 
 
-def test_a_seed_part_with_other_settings_is_not_merged(tmp_path):
+def one_seed_parts(tmp_path, settings: list[dict]) -> tuple:
+    """A cell folder with one one-seed part per entry of `settings` (seed i gets settings[i] in its
+    config.json), and `merge(i)`: merge part i into the cell."""
     whole = tmp_path / "table1" / "navigation-sparse-cpig"
-    for name, lr, seed in (("seeds_0-0", 0.1, 0), ("seeds_1-1", 0.2, 1)):
-        part = whole / name
+    for seed, own in enumerate(settings):
+        part = whole / f"seeds_{seed}-{seed}"
         write_metrics(part, [(100, seed, 1.0, 0)])
-        config = {"config": {"seed": seed, "n_seeds": 1, "actor_lr": lr}, "sweep": {}, "seeds": [seed]}
+        config = {"config": {"seed": seed, "n_seeds": 1, **own}, "sweep": {}, "seeds": [seed]}
         (part / "config.json").write_text(json.dumps({**config, "runs": [{"seed": seed}], "command": []}))
         (part / "cell.json").write_text(
             json.dumps({"device": "cpu (cpu)", "platform": "cpu", "device_kind": "cpu", "sessions": []})
         )
-    cell = lambda name, seed: reproduce.Cell(  # noqa: E731
-        "table1", "navigation", "cpig", "sparse", 100, whole / name, whole=whole, first_seed=seed
-    )
-    scale = reproduce.SCALES["paper"]
-    reproduce.merge_part(cell("seeds_0-0", 0), scale)
+
+    def merge(seed: int) -> None:
+        part = whole / f"seeds_{seed}-{seed}"
+        cell = reproduce.Cell(
+            "table1", "navigation", "cpig", "sparse", 100, part, whole=whole, first_seed=seed
+        )
+        reproduce.merge_part(cell, reproduce.SCALES["paper"])
+
+    return whole, merge
+
+
+def test_a_seed_part_with_other_settings_is_not_merged(tmp_path):
+    whole, merge = one_seed_parts(tmp_path, [{"actor_lr": 0.1}, {"actor_lr": 0.2}])
+    merge(0)
     with pytest.raises(SystemExit, match="differs from the cell in actor_lr"):
-        reproduce.merge_part(cell("seeds_1-1", 1), scale)
+        merge(1)
     assert [r["seed"] for r in rr.read_cell(whole)] == [0]
 
 
@@ -413,22 +424,10 @@ def test_a_field_an_older_cell_lacks_counts_at_its_default(tmp_path, extra, merg
     # A cell written before `matmul_precision` existed has no such key; a part made since carries it. At the
     # field's default the part computes what the cell's code did and merges; any other value is refused, and
     # so is a key this version does not know (by name, without a traceback).
-    whole = tmp_path / "table1" / "navigation-sparse-cpig"
-    for name, seed, own in (("seeds_0-0", 0, {}), ("seeds_1-1", 1, extra)):
-        part = whole / name
-        write_metrics(part, [(100, seed, 1.0, 0)])
-        config = {"config": {"seed": seed, "n_seeds": 1, **own}, "sweep": {}, "seeds": [seed]}
-        (part / "config.json").write_text(json.dumps({**config, "runs": [{"seed": seed}], "command": []}))
-        (part / "cell.json").write_text(
-            json.dumps({"device": "cpu (cpu)", "platform": "cpu", "device_kind": "cpu", "sessions": []})
-        )
-    cell = lambda name, seed: reproduce.Cell(  # noqa: E731
-        "table1", "navigation", "cpig", "sparse", 100, whole / name, whole=whole, first_seed=seed
-    )
-    scale = reproduce.SCALES["paper"]
-    reproduce.merge_part(cell("seeds_0-0", 0), scale)
+    whole, merge = one_seed_parts(tmp_path, [{}, extra])
+    merge(0)
     if merges:
-        reproduce.merge_part(cell("seeds_1-1", 1), scale)
+        merge(1)
         assert sorted(r["seed"] for r in rr.read_cell(whole)) == [0, 1]
     else:
         key = next(iter(extra))
@@ -436,5 +435,5 @@ def test_a_field_an_older_cell_lacks_counts_at_its_default(tmp_path, extra, merg
             f"differs from the cell in {key}" if key == "matmul_precision" else f"unknown config key '{key}'"
         )
         with pytest.raises(SystemExit, match=match):
-            reproduce.merge_part(cell("seeds_1-1", 1), scale)
+            merge(1)
         assert [r["seed"] for r in rr.read_cell(whole)] == [0]
