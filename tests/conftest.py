@@ -38,6 +38,14 @@ OPT_FLAG = fast_compile.OPT_FLAG
 # dynamics tests 82 s -> 63 s; the golden metrics stay within their tolerance. XLA aborts the process on a
 # flag it does not know, so a jaxlib without this one (a later version) is probed first and then skipped.
 EMITTER_FLAG = "--xla_cpu_use_fusion_emitters"
+# XLA:CPU's optimisation preset for runtime (`CPU_OPT_PRESET_FAST_RUNTIME`; XLA's default preset is
+# `CPU_OPT_PRESET_DEFAULT`), beside the two flags above: measured 2026-12-24 on the 2-core machine, jax
+# 0.10.2, `-n 0`, alternating with the default three times: HATD3's and CPIG-DM's learning tests 84.1 / 85.7
+# / 84.6 s -> 79.5 / 77.4 / 75.8 s (their two chunk compiles 17.4 s -> 14.6-17.0 s), test_mamujoco_parity.py
+# 124.5 -> 113.9 s (MJX step compiles 60.8 -> 55.5 s), tests/cli/test_cli.py 217 -> 181 s; the golden
+# metrics, the trainer, the learner steps and the parity tests pass with it. Probed like the emitter flag
+# (a jaxlib without it skips it).
+PRESET_FLAG = "--xla_cpu_opt_preset"
 
 
 def _xla_accepts(flag: str) -> bool:
@@ -54,6 +62,8 @@ if OPT_FLAG not in _flags:
     _flags = f"{_flags} {OPT_FLAG}=1"
 if EMITTER_FLAG not in _flags and _xla_accepts(f"{EMITTER_FLAG}=false"):
     _flags = f"{_flags} {EMITTER_FLAG}=false"  # xdist workers inherit it: only the controller probes
+if PRESET_FLAG not in _flags and _xla_accepts(f"{PRESET_FLAG}=CPU_OPT_PRESET_FAST_RUNTIME"):
+    _flags = f"{_flags} {PRESET_FLAG}=CPU_OPT_PRESET_FAST_RUNTIME"
 os.environ["XLA_FLAGS"] = _flags.strip()
 # Child processes of the modules marked `children_compile_fast` (the CLI, the MuJoCo CLI run, the render
 # CLI, the reproduction driver, the device runner, the benchmark smoke, the sharding child, the multihost
