@@ -50,7 +50,7 @@ if __package__ in (None, ""):  # `python experiments/reproduce.py`: make the rep
 
 from cpig_jax.algos import registry  # noqa: E402
 from cpig_jax.core.settings import ConfigError  # noqa: E402
-from cpig_jax.runs.spec import own_keys  # noqa: E402
+from cpig_jax.runs.spec import config_from_json, config_to_json, own_keys  # noqa: E402
 from envs import returns  # noqa: E402
 from experiments import reproduce_report as rr  # noqa: E402
 
@@ -393,7 +393,6 @@ def merge_part(part: Cell, scale: Scale) -> None:
     versions), cell.json (every part's sessions) and a log.txt naming the parts' logs. The part's
     metrics.csv and curve.png are then removed (the cell holds its rows: each row stored once)."""
     from cpig_jax.runs import outputs
-    from cpig_jax.runs import spec as run_spec
 
     whole, src = part.whole, part.dir
     part_config = json.loads((src / "config.json").read_text())
@@ -405,8 +404,7 @@ def merge_part(part: Cell, scale: Scale) -> None:
         # the behaviour it was added with (e.g. matmul_precision "default": the same programs as before it).
         try:
             mine, theirs = (
-                run_spec.config_to_json(run_spec.config_from_json(c["config"]))
-                for c in (part_config, whole_config)
+                config_to_json(config_from_json(c["config"])) for c in (part_config, whole_config)
             )
         except ConfigError as error:  # a key this version does not know: the cell or part is another's
             raise SystemExit(f"{src}: cannot merge into {whole}: {error}") from None
