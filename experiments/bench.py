@@ -1132,6 +1132,113 @@ def flops_table(env_name: str, algo_name: str, overrides: dict | None = None) ->
     return "\n".join(lines)
 
 
+# What each launch of a compiled program moves: its operands' and its result's bytes, from the shapes in the
+# HLO text (an instruction's line `%name = TYPE op(%a, %b), ...`; TYPE may be a tuple).
+_DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "f16": 2, "bf16": 2, "s16": 2, "u16": 2, "f32": 4, "s32": 4,
+                "u32": 4, "f64": 8, "s64": 8, "u64": 8}  # fmt: skip
+_ARRAY_TYPE = re.compile(r"\b(" + "|".join(_DTYPE_BYTES) + r")\[([0-9,]*)\]")
+_DEF = re.compile(r"^\s*(?:ROOT )?(%[^\s=]+) = (.*?) ([a-z][\w-]*)\((.*)$")
+_LAUNCH = ("fusion", "dot", "convolution", "copy", "transpose", "custom-call")
+TRAFFIC_KINDS = (
+    "matmuls",
+    "elementwise in the networks, forward",
+    "elementwise in the networks' gradients",
+    "outside the networks (optimiser, EMA and target averages, losses)",
+    "random draws",
+    "unnamed",
+)
+_RANDOM = re.compile(r"threefry|_normal|_randint|_bernoulli|_uniform|random_")
+_CALLS = re.compile(r"calls=(%[^\s,]+)")
+_GATHERING = re.compile(r"\b(reduce|reduce-window|gather|scatter|dot|convolution|sort)\(")
+_MODULE = re.compile(r"(?:^|[(/])[A-Z]\w*(?:_\d+)?(?=[/)]|$)")  # a flax module in a name stack
+
+
+def type_bytes(hlo_type: str) -> int:
+    """Bytes of an HLO type: an array `f32[3,256]{1,0}` or a tuple of them."""
+    return sum(_DTYPE_BYTES[dt] * math.prod(int(d) for d in dims.split(",") if d)
+               for dt, dims in _ARRAY_TYPE.findall(hlo_type))  # fmt: skip
+
+
+def type_elements(hlo_type: str) -> int:
+    """Elements of an HLO type, summed over a tuple's arrays."""
+    return sum(math.prod(int(d) for d in dims.split(",") if d) for _, dims in _ARRAY_TYPE.findall(hlo_type))
+
+
+def itemsize(hlo_type: str) -> int:
+    """Bytes per element of an array type (its first array's, for a tuple); 0 when it has none."""
+    found = _ARRAY_TYPE.search(hlo_type)
+    return _DTYPE_BYTES[found.group(1)] if found else 0
+
+
+def traffic_kind(op: str, op_name: str, callee: list[str]) -> str:
+    """Which TRAFFIC_KINDS a launch belongs to, from its opcode, its metadata's op_name (JAX's name stack:
+    the transformations and flax modules around the op) and the lines of the computation it calls."""
+    if op in ("dot", "convolution") or any(re.search(r"\b(dot|convolution)\(", ln) for ln in callee):
+        return TRAFFIC_KINDS[0]
+    if not op_name:
+        return TRAFFIC_KINDS[5]
+    if _RANDOM.search(op_name):
+        return TRAFFIC_KINDS[4]
+    if _MODULE.search(op_name):
+        return TRAFFIC_KINDS[2] if "transpose(" in op_name else TRAFFIC_KINDS[1]
+    return TRAFFIC_KINDS[3]
+
+
+def traffic(hlo_text: str) -> dict[str, tuple[int, int]]:
+    """Bytes moved (operands + result, from their types) and launches per TRAFFIC_KINDS of a compiled
+    module: every fusion, matmul, copy, transpose and custom call outside fused computations, each counted
+    once however often a loop runs it: what each launch writes and reads, where an elementwise loop fusion
+    (no reduction, gather or matmul inside) reads at most one element of each operand per element it
+    writes (a fusion writing one parameter leaf from a flat vector reads that leaf's slice), and any other
+    launch reads its operands whole. XLA's `cost_analysis` "bytes accessed" is its own count of the same
+    program."""
+    comps, _ = hlo_computations(hlo_text)
+    types = {}
+    for lines in comps.values():
+        for line in lines:
+            m = _DEF.match(line)
+            if m:
+                types[m.group(1)] = m.group(2)
+    fused = {c for lines in comps.values() for ln in lines if " fusion(" in ln for c in _CALLS.findall(ln)}
+    out = {kind: (0, 0) for kind in TRAFFIC_KINDS}
+    for name, lines in comps.items():
+        if name in fused:
+            continue  # a fusion's body: its call site is what launches
+        for line in lines:
+            m = _DEF.match(line)
+            if not m or m.group(3) not in _LAUNCH:
+                continue
+            operands = [types.get(a, "") for a in re.findall(r"%[\w.-]+", m.group(4).split("), ")[0])]
+            callee = comps.get(next(iter(_CALLS.findall(line)), ""), [])
+            reads = [type_bytes(t) for t in operands]
+            if "kind=kLoop" in line and not any(_GATHERING.search(ln) for ln in callee):
+                # an elementwise loop reads at most one element of an operand per element it writes (of a
+                # slice, only the slice), in the operand's dtype
+                limit = type_elements(m.group(2))
+                reads = [min(b, limit * itemsize(t)) for b, t in zip(reads, operands, strict=True)]
+            moved = type_bytes(m.group(2)) + sum(reads)
+            op_name = re.search(r'op_name="([^"]*)"', line)
+            kind = traffic_kind(m.group(3), op_name.group(1) if op_name else "", callee)
+            moved_sum, launches = out[kind]
+            out[kind] = (moved_sum + moved, launches + 1)
+    return out
+
+
+def traffic_table(hlo_text: str, label: str) -> str:
+    """`traffic` as a markdown table with each kind's share."""
+    rows = traffic(hlo_text)
+    total = sum(b for b, _ in rows.values()) or 1
+    lines = [
+        f"{label}: {total / 2**20:.1f} MB moved by the update's launches (operands + results)",
+        "",
+        "| kind | MB | share | launches |",
+        "|---|---:|---:|---:|",
+    ]
+    for kind, (moved, n) in sorted(rows.items(), key=lambda kv: -kv[1][0]):
+        lines.append(f"| {kind} | {moved / 2**20:.1f} | {moved / total:.1%} | {n} |")
+    return "\n".join(lines)
+
+
 def cost_columns(compiled) -> dict[str, float]:
     """XLA's own cost model of a compiled program (`cost_analysis()`): GFLOP and MB of memory traffic.
     With several seeds vmapped the GPU iteration is busy running kernels, not waiting on launches (the
@@ -1198,13 +1305,15 @@ def run_census_update(args: argparse.Namespace) -> list[dict]:
     256, `time`'s section-1 config) on whatever backend JAX has, CPU included."""
     off_policy_only("census-update", args.algos)
     overrides = parse_set(args.set)
-    rows, lines = [], []
+    rows, lines, traffic_tables = [], [], []
     for env_name in args.envs:
         for algo_name in args.algos:
             with threefry_lowering(args.threefry_lowering):
                 compiled = compiled_update(env_name, algo_name, args.seeds, overrides)
             counts = {**count_ops(compiled.as_text()), **cost_columns(compiled)}
             rows.append({"env": env_name, "algo": algo_name, "seeds": args.seeds, **counts})
+            if args.traffic:
+                traffic_tables.append(traffic_table(compiled.as_text(), f"{env_name} {algo_name}"))
             print(f"[census] {env_name} {algo_name}: {counts}", file=sys.stderr, flush=True)
             if not lines:
                 lines = ["| env | algo | seeds | " + " | ".join(counts) + " |"]
@@ -1216,6 +1325,8 @@ def run_census_update(args: argparse.Namespace) -> list[dict]:
     if args.flops:
         tables = [flops_table(e, a, overrides) for e in args.envs for a in args.algos]
         body += "\n\n" + "\n\n".join(tables)
+    if traffic_tables:
+        body += "\n\n" + "\n\n".join(traffic_tables)
     report(args, body)
     return rows
 
@@ -1539,6 +1650,12 @@ def build_parser() -> argparse.ArgumentParser:
                 "--flops",
                 action="store_true",
                 help="also a table of one seed's update matmul FLOPs by learner step, network and pass",
+            )
+            p.add_argument(
+                "--traffic",
+                action="store_true",
+                help="also a table of the bytes the update's launches move, by kind (matmuls, the networks' "
+                "elementwise work forward and in their gradients, optimiser and averages, random draws)",
             )
     return parser
 

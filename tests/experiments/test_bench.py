@@ -268,3 +268,58 @@ def test_caller_of_names_the_learner_step_that_update_called():
     assert caller_of(cut, "cpig_jax/algos", "update") == "Nets.agent_step"
     assert caller_of(traceback((pkg, "update")), "cpig_jax/algos", "update") == "update"
     assert caller_of(traceback((other, "bind")), "cpig_jax/algos", "update") == "-"
+
+
+def test_traffic_counts_each_launchs_bytes_by_kind_worked_out_by_hand():
+    """Hand-made compiled HLO: a matmul fusion (f32[4,8] x f32[8,8] -> f32[4,8]: 128 + 256 + 128 bytes), an
+    elementwise loop fusion that writes one 10-element parameter leaf from a 1,000-element flat update
+    vector (reads 10 elements of it, not 1,000: 40 + 40 + 40 bytes), a reduction fusion over a gradient
+    (reads its whole 256-element operand: 1,024 + 4 bytes) and a draw; the fused bodies are not launches."""
+    from experiments import bench
+
+    hlo = """%fused_dot (a: f32[4,8], b: f32[8,8]) -> f32[4,8] {
+  %a = f32[4,8]{1,0} parameter(0)
+  %b = f32[8,8]{1,0} parameter(1)
+  ROOT %d = f32[4,8]{1,0} dot(%a, %b), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+}
+
+%fused_leaf (p: f32[10], u: f32[1000]) -> f32[10] {
+  %p = f32[10]{0} parameter(0)
+  %u = f32[1000]{0} parameter(1)
+  %s = f32[10]{0} slice(%u), slice={[990:1000]}
+  ROOT %add.1 = f32[10]{0} add(%p, %s)
+}
+
+%fused_norm (g: f32[16,16]) -> f32[] {
+  %g = f32[16,16]{1,0} parameter(0)
+  %c = f32[] constant(0)
+  ROOT %r = f32[] reduce(%g, %c), dimensions={0,1}, to_apply=%sum
+}
+
+ENTRY %main (x: f32[4,8]) -> f32[4,8] {
+  %x = f32[4,8]{1,0} parameter(0)
+  %w = f32[8,8]{1,0} parameter(1)
+  %leaf = f32[10]{0} parameter(2)
+  %flat = f32[1000]{0} parameter(3)
+  %grad = f32[16,16]{1,0} parameter(4)
+  %k = u32[2]{0} parameter(5)
+  %new = f32[10]{0} fusion(%leaf, %flat), kind=kLoop, calls=%fused_leaf, metadata={op_name="jit(u)/add"}
+  %norm = f32[] fusion(%grad), kind=kInput, calls=%fused_norm, metadata={op_name="transpose(jvp(MLP))/r"}
+  %bits = u32[2]{0} fusion(%k), kind=kLoop, calls=%fused_leaf, metadata={op_name="jit(_normal)/t"}
+  ROOT %y = f32[4,8]{1,0} fusion(%x, %w), kind=kOutput, calls=%fused_dot, metadata={op_name="jvp(MLP)/d"}
+}"""
+    moved = bench.traffic(hlo)
+    kinds = dict(
+        zip(
+            ("matmul", "forward", "backward", "outside", "random", "unnamed"),
+            bench.TRAFFIC_KINDS,
+            strict=True,
+        )
+    )
+    assert moved[kinds["matmul"]] == (128 + 256 + 128, 1)
+    assert moved[kinds["outside"]] == (40 + 40 + 40, 1)
+    assert moved[kinds["backward"]] == (1024 + 4, 1)
+    assert moved[kinds["random"]] == (8 + 8, 1)
+    assert moved[kinds["forward"]] == moved[kinds["unnamed"]] == (0, 0)
+    table = bench.traffic_table(hlo, "hand-made")
+    assert "| matmuls | 0.0 | 30.5% | 1 |" in table  # 512 of 1,676 bytes
