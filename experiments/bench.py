@@ -1184,14 +1184,35 @@ def traffic_kind(op: str, op_name: str, callee: list[str]) -> str:
     return TRAFFIC_KINDS[3]
 
 
+def sliced_reads(callee: list[str]) -> dict[int, int]:
+    """Of a fused computation's parameters that it only slices (every use a `slice` or `dynamic-slice`),
+    parameter index -> the bytes of those slices: what the fusion reads of such an operand (a network's
+    layer reading its weights out of a flat parameter vector)."""
+    params, uses = {}, {}
+    for line in callee:
+        m = _DEF.match(line)
+        if not m:
+            continue
+        if m.group(3) == "parameter":
+            params[m.group(1)] = int(m.group(4).split(")")[0])
+        for operand in re.findall(r"%[\w.-]+", m.group(4).split("), ")[0]):
+            uses.setdefault(operand, []).append((m.group(3), type_bytes(m.group(2))))
+    return {
+        index: sum(b for _, b in uses[name])
+        for name, index in params.items()
+        if uses.get(name) and all(op in ("slice", "dynamic-slice") for op, _ in uses[name])
+    }
+
+
 def traffic(hlo_text: str) -> dict[str, tuple[int, int]]:
     """Bytes moved (operands + result, from their types) and launches per TRAFFIC_KINDS of a compiled
     module: every fusion, matmul, copy, transpose and custom call outside fused computations, each counted
-    once however often a loop runs it: what each launch writes and reads, where an elementwise loop fusion
-    (no reduction, gather or matmul inside) reads at most one element of each operand per element it
-    writes (a fusion writing one parameter leaf from a flat vector reads that leaf's slice), and any other
-    launch reads its operands whole. XLA's `cost_analysis` "bytes accessed" is its own count of the same
-    program."""
+    once however often a loop runs it: what each launch writes and reads, where a fusion reads of an operand
+    it only slices just the slices (`sliced_reads`), an elementwise loop fusion (no reduction, gather or
+    matmul inside) at most one element of each operand per element it writes (a fusion writing one
+    parameter leaf from a flat vector reads that leaf's slice), and any other launch its operands whole.
+    XLA's `cost_analysis` "bytes accessed" is its own count of the same program (it can differ: it knows
+    what each fused op reads; this counts per launch)."""
     comps, _ = hlo_computations(hlo_text)
     types = {}
     for lines in comps.values():
@@ -1210,7 +1231,8 @@ def traffic(hlo_text: str) -> dict[str, tuple[int, int]]:
                 continue
             operands = [types.get(a, "") for a in re.findall(r"%[\w.-]+", m.group(4).split("), ")[0])]
             callee = comps.get(next(iter(_CALLS.findall(line)), ""), [])
-            reads = [type_bytes(t) for t in operands]
+            sliced = sliced_reads(callee)
+            reads = [sliced.get(i, type_bytes(t)) for i, t in enumerate(operands)]
             if "kind=kLoop" in line and not any(_GATHERING.search(ln) for ln in callee):
                 # an elementwise loop reads at most one element of an operand per element it writes (of a
                 # slice, only the slice), in the operand's dtype

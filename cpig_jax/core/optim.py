@@ -7,14 +7,18 @@ the state. (Passing
 the rate at update time instead, to an optimiser without injected hyperparameters, changed the training
 numbers at float32 rounding, ~2e-6 relative after one chunk: this keeps them bit-identical.)
 The clip and Adam run on ONE raveled vector per parameter group (`flatten`): on a GPU, launch-bound at these
-network sizes, that is a few kernels per group instead of a few per leaf (BENCHMARKS.md).
+network sizes, that is a few kernels per group instead of a few per leaf (BENCHMARKS.md). A learner that
+also STORES its parameters as one vector per group (`Flat`, CPIG's) writes them, their EMA and their targets
+with one kernel each as well.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
@@ -52,3 +56,42 @@ def tree_ema(ema: Any, new: Any, decay: jax.Array) -> Any:
     """ema <- decay * ema + (1 - decay) * new, leaf by leaf (Polyak averaging of target networks; CPIG's
     EMA policy). A Polyak rate tau is decay = 1 - tau."""
     return jax.tree.map(lambda e, n: decay * e + (1.0 - decay) * n, ema, new)
+
+
+@jax.tree_util.register_pytree_with_keys_class
+class Flat:
+    """A parameter tree stored as ONE vector: its leaves raveled in `jax.tree.leaves` order (the order of
+    `ravel_pytree`, so the clipped Adam of `adam` sees the same vector as before) along the last axis,
+    leading axes (agents, seeds) kept. It is a pytree with one leaf, `flat`, so the Adam step, the
+    parameter add and the EMA / target averages (`tree_ema`) are one elementwise pass over the vector each,
+    where a tree of L leaves took L kernels to write (BENCHMARKS.md, "What an update's launches move").
+    `.tree` gives the tree back, as slices of the vector, for the networks to apply; gradients through it
+    come back as a Flat. The layout (tree structure and leaf shapes) is static."""
+
+    def __init__(self, flat: jax.Array, layout: tuple):
+        self.flat, self.layout = flat, layout
+
+    def tree_flatten_with_keys(self):
+        return ((jax.tree_util.GetAttrKey("flat"), self.flat),), self.layout
+
+    @classmethod
+    def tree_unflatten(cls, layout, children):
+        return cls(children[0], layout)
+
+    @classmethod
+    def of(cls, tree: Any) -> Flat:
+        """`tree` (float32 leaves, no leading axes) as one vector."""
+        leaves, treedef = jax.tree.flatten(tree)
+        flat = jnp.concatenate([jnp.ravel(x) for x in leaves]) if leaves else jnp.zeros((0,), jnp.float32)
+        return cls(flat, (treedef, tuple(tuple(x.shape) for x in leaves)))
+
+    @property
+    def tree(self) -> Any:
+        """The parameter tree: each leaf a slice of the vector, with the vector's leading axes in front."""
+        treedef, shapes = self.layout
+        lead, leaves, start = self.flat.shape[:-1], [], 0
+        for shape in shapes:
+            size = math.prod(shape)
+            leaves.append(self.flat[..., start : start + size].reshape(*lead, *shape))
+            start += size
+        return jax.tree.unflatten(treedef, leaves)

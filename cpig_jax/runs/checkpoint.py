@@ -361,6 +361,12 @@ def restore(path: Path, template: Any, identity: dict[str, Any]) -> tuple[Any, d
         )
     wanted, (template, resized) = template, _as_stored(meta, template)
     for saved, here in zip(meta["leaves"], describe(template), strict=False):
+        if saved[0] != here[0]:
+            raise CheckpointError(
+                f"{path}: the checkpoint's state has leaf {saved[0]} where this run's has {here[0]} (a state "
+                "of another layout, e.g. written before parameters were stored as flat vectors); refusing "
+                "to resume"
+            )
         if saved != here:
             raise CheckpointError(
                 f"{path}: state leaf {here[0]} is {saved[1]} {saved[2]} in the checkpoint but "

@@ -33,6 +33,7 @@ from cpig_jax.algos import make_algorithm
 from cpig_jax.algos.base import Algorithm
 from cpig_jax.algos.cpig import intention
 from cpig_jax.core.config import Config, make_hparams
+from cpig_jax.core.optim import Flat
 from cpig_jax.core.trainer import (
     TrainState,
     make_trainer,
@@ -135,6 +136,8 @@ def intention_codes(config: Config, learner: Any, obs_history: jax.Array) -> jax
     codebook = getattr(learner, "codebook", None)
     if not encoder_params or codebook is None:
         return jnp.full(obs_history.shape[:1], -1, jnp.int32)
+    if isinstance(encoder_params, Flat):  # CPIG stores its parameters as flat vectors
+        encoder_params = encoder_params.tree
     encoder = intention.HistoryEncoder(code_dim=config.code_dim, hidden=config.encoder_hidden)
     z_e = jax.vmap(encoder.apply)(encoder_params, obs_history)
     return intention.nearest_code(z_e, codebook)[0]

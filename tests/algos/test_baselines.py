@@ -149,15 +149,15 @@ def test_hatd3_second_agent_sees_first_agents_updated_action(hatd3_run):
     @jax.jit
     def agent1_step(agent0_action):
         def loss(p):
-            joint = jnp.stack([agent0_action, policy(p, obs[1]) * mask[1]], axis=1)
-            return -jnp.mean(critic.apply(out.critic, batch.global_state, joint)[0])
+            joint = jnp.stack([agent0_action, policy(p.tree, obs[1]) * mask[1]], axis=1)
+            return -jnp.mean(critic.apply(out.critic.tree, batch.global_state, joint)[0])
 
         p1 = take(learner.actor, 1)
         updates, _ = adam(math.inf).update(jax.grad(loss)(p1), take(learner.actor_opt, 1), p1)
         return jax.tree.map(jnp.add, p1, updates)
 
-    new_a0 = policy(take(out.actor, 0), obs[0]) * mask[0]
-    old_a0 = policy(take(learner.actor, 0), obs[0]) * mask[0]
+    new_a0 = policy(take(out.actor, 0).tree, obs[0]) * mask[0]
+    old_a0 = policy(take(learner.actor, 0).tree, obs[0]) * mask[0]
     assert changed(new_a0, old_a0)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6),
                  take(out.actor, 1), agent1_step(new_a0))  # fmt: skip
@@ -189,7 +189,7 @@ def test_hatd3_steps_alone_touch_only_their_own_networks_and_average_the_targets
     obs = jnp.swapaxes(batch.obs, 0, 1)
     joint_of = lambda actor: jnp.swapaxes(nets.all_policies(actor, obs) * nets.action_mask[:, None], 0, 1)
     q1 = lambda lr, actor: float(
-        jnp.mean(nets.critic.apply_first(lr.critic, batch.global_state, joint_of(actor)))
+        jnp.mean(nets.critic.apply_first(lr.critic.tree, batch.global_state, joint_of(actor)))
     )
     actor_step = jax.jit(functools.partial(hatd3.update_actors, nets))
     after = actor_step(after_critic, batch, joint_of(after_critic.actor), jax.random.key(2), hp)
@@ -537,12 +537,12 @@ def test_hatd3_critic_loss_uses_the_nstep_target_hand_formula():
     critic, mask = hatd3.make_harl_critic(config), jnp.asarray(env.action_mask)
     next_obs = batch.nstep_obs_history[:, :, -1]  # [B, n_agents, obs_dim]
     next_actions = jnp.stack(
-        [policy(take_agent(learner.actor_target, i), next_obs[:, i]) * mask[i] for i in range(2)],
+        [policy(take_agent(learner.actor_target.tree, i), next_obs[:, i]) * mask[i] for i in range(2)],
         axis=1,
     )
-    next_q = np.asarray(critic.apply(learner.critic_target, batch.nstep_global_state, next_actions))
+    next_q = np.asarray(critic.apply(learner.critic_target.tree, batch.nstep_global_state, next_actions))
     target = np.asarray(batch.nstep_reward) + discount * next_q.min(axis=0)
-    q = np.asarray(critic.apply(learner.critic, batch.global_state, batch.actions))
+    q = np.asarray(critic.apply(learner.critic.tree, batch.global_state, batch.actions))
     hand_loss = np.sum(np.mean((q - target[None]) ** 2, axis=-1))
     np.testing.assert_allclose(float(metrics["critic_loss"]), hand_loss, rtol=1e-5)
     one_step = np.asarray(batch.reward) + 0.99 * (1 - np.asarray(batch.terminal)) * next_q.min(axis=0)

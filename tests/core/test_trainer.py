@@ -87,7 +87,9 @@ def test_warmup_chunk_does_not_update_and_learning_chunk_does(trainer):
     state2, m2 = trainer.train_chunk_batch(state1, True)
     changed = [
         not np.allclose(a, b)
-        for a, b in zip(jax.tree.leaves(state2.learner.critic), jax.tree.leaves(before), strict=True)
+        for a, b in zip(
+            jax.tree.leaves(state2.learner.critic.tree), jax.tree.leaves(before.tree), strict=True
+        )
     ]
     assert all(changed)
     for key in ("critic_loss", "actor_loss", "reference_fraction", "q_mean", "recon_loss", "perplexity"):

@@ -323,3 +323,24 @@ ENTRY %main (x: f32[4,8]) -> f32[4,8] {
     assert moved[kinds["forward"]] == moved[kinds["unnamed"]] == (0, 0)
     table = bench.traffic_table(hlo, "hand-made")
     assert "| matmuls | 0.0 | 30.5% | 1 |" in table  # 512 of 1,676 bytes
+
+
+def test_traffic_counts_an_operand_a_fusion_only_slices_at_the_slices_size():
+    """A reduction fusion (not an elementwise loop) reading two 16-element slices of a 1,000-element flat
+    vector reads 2 x 64 bytes of it, not 4,000."""
+    from experiments import bench
+
+    hlo = """%fused_two (v: f32[1000]) -> f32[] {
+  %v = f32[1000]{0} parameter(0)
+  %a = f32[16]{0} slice(%v), slice={[0:16]}
+  %b = f32[16]{0} slice(%v), slice={[16:32]}
+  %m = f32[16]{0} multiply(%a, %b)
+  %c = f32[] constant(0)
+  ROOT %r = f32[] reduce(%m, %c), dimensions={0}, to_apply=%sum
+}
+
+ENTRY %main (v: f32[1000]) -> f32[] {
+  %v = f32[1000]{0} parameter(0)
+  ROOT %dot_of_slices = f32[] fusion(%v), kind=kInput, calls=%fused_two, metadata={op_name="jit(u)/r"}
+}"""
+    assert bench.traffic(hlo)[bench.TRAFFIC_KINDS[3]] == (2 * 64 + 4, 1)

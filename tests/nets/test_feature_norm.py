@@ -11,12 +11,14 @@ from cpig_jax.algos.cpig.consistency import ConsistencyNet
 from cpig_jax.algos.cpig.diffusion import NoiseNet
 from cpig_jax.algos.cpig.policies import DeterministicNet
 from cpig_jax.core.config import Config, make_hparams
+from cpig_jax.core.optim import Flat
 from cpig_jax.nets.critics import make_twin_critic
 from cpig_jax.nets.mlp import MLP
 from tests.toy_env import ToyEnv
 
 
 def has_input_norm(tree) -> bool:
+    tree = tree.tree if isinstance(tree, Flat) else tree  # learners that store their parameters flat
     return any(
         "input_norm" in jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_leaves_with_path(tree)
     )

@@ -88,6 +88,18 @@ def test_other_run_or_other_shapes_are_refused(tmp_path):
         checkpoint.restore(path, jax.eval_shape(lambda: toy_state(width=4)), IDENTITY)
 
 
+def test_a_state_of_another_layout_is_refused_naming_both_leaves(tmp_path):
+    """Parameters saved as a tree, restored into a state that keeps them as one flat vector."""
+    from cpig_jax.core.optim import Flat
+
+    path = checkpoint.save(tmp_path, 100, toy_state(), IDENTITY, {})
+    flat = jax.eval_shape(lambda: toy_state().replace(params=Flat.of(toy_state().params)))
+    with pytest.raises(
+        CheckpointError, match=r"has leaf \.params\['b'\] where this run's has \.params\.flat"
+    ):
+        checkpoint.restore(path, flat, IDENTITY)
+
+
 def test_damaged_bytes_or_metadata_are_refused(tmp_path):
     path = checkpoint.save(tmp_path, 100, toy_state(), IDENTITY, {})
     template = jax.eval_shape(toy_state)

@@ -29,7 +29,7 @@ from cpig_jax.algos.cpig import intention, losses
 from cpig_jax.algos.cpig.policies import PolicyModel, make_policy, sample_and_reference_loss, select_candidate
 from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.core.buffer import Batch
-from cpig_jax.core.optim import adam, init_opt, tree_ema
+from cpig_jax.core.optim import Flat, adam, init_opt, tree_ema
 from cpig_jax.core.settings import (
     REFERENCE_LOSSES,
     SELECTIONS,
@@ -67,12 +67,15 @@ METRICS = (
 
 @struct.dataclass
 class CPIGLearner:
-    actor: dict  # per-agent policy params, stacked on a leading agent axis
-    actor_ema: dict  # f_theta_ema: reference-loss targets and TD-target actions
-    critic: dict  # twin critics, stacked on a leading axis of 2
-    critic_target: dict
-    encoder: dict  # per-agent history encoders, stacked on the agent axis ({} without intentions)
-    decoder: dict  # global-state decoder ({} without intentions)
+    """The networks' parameters are `optim.Flat` vectors (`.tree` gives the parameter tree): the optimiser,
+    the EMA policy and the target critics then update one vector per group."""
+
+    actor: Flat  # per-agent policy params, one vector per agent: [n_agents, P]
+    actor_ema: Flat  # f_theta_ema: reference-loss targets and TD-target actions
+    critic: Flat  # twin critics (the tree stacks them on a leading axis of 2)
+    critic_target: Flat
+    encoder: Flat | dict  # per-agent history encoders, [n_agents, P] ({} without intentions)
+    decoder: Flat | dict  # global-state decoder ({} without intentions)
     codebook: intention.Codebook  # EMA statistics: state, not trainable parameters
     actor_opt: tuple
     critic_opt: tuple
@@ -160,14 +163,16 @@ def init(nets: CPIGNets, key: jax.Array, hp: HParams) -> CPIGLearner:
     n_agents, obs_dim, config = nets.n_agents, nets.obs_dim, nets.config
     actor_key, critic_key, enc_key, dec_key, code_key = jax.random.split(key, 5)
     obs, psi, mask = jnp.zeros((1, obs_dim)), jnp.zeros((1, nets.psi_dim)), jnp.ones((1,))
-    actor = jax.vmap(lambda k: nets.policy.init(k, obs, psi, mask))(jax.random.split(actor_key, n_agents))
-    critic_params = nets.critic.init(
-        critic_key, jnp.zeros((1, nets.state_dim)), jnp.zeros((1, n_agents, nets.act_dim))
+    actor = jax.vmap(lambda k: Flat.of(nets.policy.init(k, obs, psi, mask)))(
+        jax.random.split(actor_key, n_agents)
+    )
+    critic_params = Flat.of(
+        nets.critic.init(critic_key, jnp.zeros((1, nets.state_dim)), jnp.zeros((1, n_agents, nets.act_dim)))
     )
     if nets.use_intention:
         hist = jnp.zeros((1, config.history_len, obs_dim))
-        enc = jax.vmap(lambda k: nets.encoder.init(k, hist))(jax.random.split(enc_key, n_agents))
-        dec = nets.decoder.init(dec_key, jnp.zeros((1, n_agents * config.code_dim)))
+        enc = jax.vmap(lambda k: Flat.of(nets.encoder.init(k, hist)))(jax.random.split(enc_key, n_agents))
+        dec = Flat.of(nets.decoder.init(dec_key, jnp.zeros((1, n_agents * config.code_dim))))
     else:
         enc, dec = {}, {}
     tx = nets.tx
@@ -192,7 +197,7 @@ def infer_psi(nets: CPIGNets, learner: CPIGLearner, obs_history: jax.Array) -> j
     """
     if not nets.use_intention:
         return jnp.zeros(obs_history.shape[:-2] + (0,))
-    z_e = over_agents(nets.encoder.apply)(learner.encoder, obs_history)
+    z_e = over_agents(nets.encoder.apply)(learner.encoder.tree, obs_history)
     return intention.nearest_code(z_e, learner.codebook)[1]
 
 
@@ -210,14 +215,14 @@ def select_joint_action(nets: CPIGNets, learner, obs, psi, mask, global_state, k
     n_agents = nets.n_agents
     sample_key, select_key = jax.random.split(key)
     cand = over_agents(nets.policy.sample)(
-        learner.actor,
+        learner.actor.tree,
         jnp.broadcast_to(obs[:, None], (n_agents, k, nets.obs_dim)),
         jnp.broadcast_to(psi[:, None], (n_agents, k, psi.shape[-1])),
         jnp.broadcast_to(mask[:, None], (n_agents, k)),
         jax.random.split(sample_key, n_agents),
     )
     joint = jnp.swapaxes(cand * nets.action_mask[:, None], 0, 1)  # [k, n_agents, A]
-    q = jnp.min(nets.critic.apply(learner.critic_target, global_state, joint), axis=0)  # [k]
+    q = jnp.min(nets.critic.apply(learner.critic_target.tree, global_state, joint), axis=0)  # [k]
     return select_candidate(joint, q, select_key, nets.config.candidate_selection)
 
 
@@ -240,7 +245,7 @@ def act(
         actions = select_joint_action(nets, learner, obs, psi, mask, global_state, sample_key, k)
     else:
         keys = jax.random.split(sample_key, n_agents)
-        actions = over_agents(nets.policy.sample)(learner.actor, obs, psi, mask, keys)
+        actions = over_agents(nets.policy.sample)(learner.actor.tree, obs, psi, mask, keys)
     if explore:
         actions = actions + hp.exploration_noise * jax.random.normal(noise_key, actions.shape)
     return jnp.clip(actions, -1.0, 1.0) * nets.action_mask
@@ -252,7 +257,7 @@ def update_intention(nets: CPIGNets, learner: CPIGLearner, batch: Batch, hp: HPa
     hist = jnp.swapaxes(batch.obs_history, 0, 1)  # [n_agents, B, h, obs_dim]
 
     def loss_fn(params):
-        enc, dec = params
+        enc, dec = params[0].tree, params[1].tree
         z_e = over_agents(nets.encoder.apply)(enc, hist)  # [n_agents, B, m]
         indices, quantized = intention.nearest_code(z_e, learner.codebook)
         psi_all = jnp.swapaxes(intention.straight_through(z_e, quantized), 0, 1).reshape(z_e.shape[1], -1)
@@ -310,13 +315,13 @@ def update_actors(
     def loss_fn(actor):
         if nets.use_reference:  # the actions and the reference loss in one network call where the policy can
             new, per_sample = over_agents(functools.partial(sample_and_reference_loss, policy))(
-                actor, learner.actor_ema, obs, own_actions, psi, masks, sample_keys, ref_keys
+                actor.tree, learner.actor_ema.tree, obs, own_actions, psi, masks, sample_keys, ref_keys
             )
         else:
-            new = over_agents(policy.sample)(actor, obs, psi, masks, sample_keys)
+            new = over_agents(policy.sample)(actor.tree, obs, psi, masks, sample_keys)
         new = new * nets.action_mask[:, None]
         joint = joint_with(n_agents, batch.actions, new)
-        q_new = nets.critic.apply_first(learner.critic, batch.global_state[None], joint)
+        q_new = nets.critic.apply_first(learner.critic.tree, batch.global_state[None], joint)
         pi_loss = jax.vmap(losses.policy_loss, in_axes=(0, None, None))(
             q_new, config.q_normalize, config.q_norm_floor
         )  # [n_agents]
@@ -354,7 +359,7 @@ def update_critics(nets: CPIGNets, learner: CPIGLearner, batch: Batch, next_q: j
     target = td.nstep_td_target(batch.nstep_reward, batch.nstep_discount, next_q[None])
 
     def loss_fn(params):
-        return td.critic_loss(nets.critic.apply(params, batch.global_state, batch.actions), target)
+        return td.critic_loss(nets.critic.apply(params.tree, batch.global_state, batch.actions), target)
 
     loss, grads = jax.value_and_grad(loss_fn)(learner.critic)
     updates, opt = nets.tx.update(grads, learner.critic_opt, learner.critic)
@@ -372,9 +377,9 @@ def bootstrap_q(nets: CPIGNets, learner: CPIGLearner, obs_history, global_state,
     `obs_history` [B', n_agents, h, obs_dim], `psi` [n_agents, B', m], `masks` [n_agents, B'],
     `keys` one per agent. -> [B']."""
     obs = jnp.swapaxes(obs_history[..., -1, :], 0, 1)  # [n_agents, B', obs_dim]
-    actions = over_agents(nets.policy.sample)(learner.actor_ema, obs, psi, masks, keys)
+    actions = over_agents(nets.policy.sample)(learner.actor_ema.tree, obs, psi, masks, keys)
     actions = jnp.swapaxes(actions * nets.action_mask[:, None], 0, 1)  # [B', n_agents, A]
-    return jnp.min(nets.critic.apply(learner.critic_target, global_state, actions), axis=0)
+    return jnp.min(nets.critic.apply(learner.critic_target.tree, global_state, actions), axis=0)
 
 
 def bootstrapped_returns(batch: Batch, tail_q: jax.Array, hp: HParams) -> jax.Array:
@@ -405,7 +410,9 @@ def behaviour_std(nets: CPIGNets, learner: CPIGLearner, batch: Batch, key: jax.A
     ones = jnp.ones(obs.shape[:2])
 
     def z_only(k):  # -> [n_agents, S, A]
-        return over_agents(nets.policy.sample)(learner.actor, obs, psi, ones, jax.random.split(k, n_agents))
+        return over_agents(nets.policy.sample)(
+            learner.actor.tree, obs, psi, ones, jax.random.split(k, n_agents)
+        )
 
     def behaviour(k):  # -> [S, n_agents, A]
         keys = jax.random.split(k, hist.shape[0])

@@ -26,7 +26,7 @@ from cpig_jax.algos.base import Algorithm, bind_steps, env_sizes, in_lockstep
 from cpig_jax.algos.harl.sequential import HARL_COMMON, HARL_SETTINGS, random_order, sequential_update
 from cpig_jax.algos.registry import AlgorithmSpec, register
 from cpig_jax.core.buffer import Batch
-from cpig_jax.core.optim import adam, init_opt, tree_ema
+from cpig_jax.core.optim import Flat, adam, init_opt, tree_ema
 from cpig_jax.core.settings import Setting, non_negative, positive_int
 from cpig_jax.nets.critics import TwinCritic
 from cpig_jax.nets.mlp import MLP
@@ -43,10 +43,10 @@ OPTIMIZER = adam(NO_CLIP)  # every actor and critic of the learner (stateless, s
 
 @struct.dataclass
 class HATD3Learner:
-    actor: dict  # per-agent deterministic actors, stacked on the agent axis
-    actor_target: dict
-    critic: dict  # twin critics, stacked on a leading axis of 2
-    critic_target: dict
+    actor: Flat  # per-agent deterministic actors, one parameter vector per agent (`optim.Flat`)
+    actor_target: Flat
+    critic: Flat  # twin critics (the tree stacks them on a leading axis of 2)
+    critic_target: Flat
     actor_opt: tuple  # per-agent Adam states, stacked on the agent axis
     critic_opt: tuple
     step: jax.Array  # [] int32: critic updates so far; actors update when it is a multiple of the delay
@@ -101,7 +101,7 @@ class HATD3Nets(NamedTuple):
 
     def all_policies(self, actor: dict, obs: jax.Array) -> jax.Array:
         """Stacked params, [n_agents, ..., obs_dim] -> [n_agents, ..., act_dim]."""
-        return jax.vmap(self.policy)(actor, obs)
+        return jax.vmap(self.policy)(actor.tree, obs)
 
 
 def make_nets(config: Config, env: MultiAgentEnv) -> HATD3Nets:
@@ -122,11 +122,13 @@ def make_hatd3(config: Config, env: MultiAgentEnv) -> Algorithm:
 
 def init(nets: HATD3Nets, key: jax.Array, hp: HParams) -> HATD3Learner:
     actor_key, critic_key = jax.random.split(key)
-    actor = jax.vmap(lambda k: nets.actor_init(k, jnp.zeros((1, nets.obs_dim))))(
+    actor = jax.vmap(lambda k: Flat.of(nets.actor_init(k, jnp.zeros((1, nets.obs_dim)))))(
         jax.random.split(actor_key, nets.n_agents)
     )
-    critic_params = nets.critic.init(
-        critic_key, jnp.zeros((1, nets.state_dim)), jnp.zeros((1, nets.n_agents, nets.act_dim))
+    critic_params = Flat.of(
+        nets.critic.init(
+            critic_key, jnp.zeros((1, nets.state_dim)), jnp.zeros((1, nets.n_agents, nets.act_dim))
+        )
     )
     return HATD3Learner(
         actor=actor,
@@ -166,9 +168,9 @@ def update_critic(
         next_actions, noise, config.hatd3_policy_noise, config.hatd3_noise_clip
     )
     next_actions = jnp.swapaxes(next_actions * nets.action_mask[:, None], 0, 1)
-    next_q = critic.apply(learner.critic_target, batch.nstep_global_state, next_actions)
+    next_q = critic.apply(learner.critic_target.tree, batch.nstep_global_state, next_actions)
     target = td.nstep_td_target(batch.nstep_reward, batch.nstep_discount, next_q)
-    loss_fn = lambda p: td.critic_loss(critic.apply(p, batch.global_state, batch.actions), target)  # noqa: E731
+    loss_fn = lambda p: td.critic_loss(critic.apply(p.tree, batch.global_state, batch.actions), target)  # noqa: E731
     loss, grads = jax.value_and_grad(loss_fn)(learner.critic)
     updates, opt = OPTIMIZER.update(grads, learner.critic_opt, learner.critic)
     params = jax.tree.map(jnp.add, learner.critic, updates)
@@ -187,14 +189,16 @@ def update_actors(
         params, opt = agent_state
 
         def loss_fn(p):
-            own = policy(p, obs[i]) * mask[i]
-            q = nets.critic.apply_first(learner.critic, batch.global_state, joint_actions.at[:, i].set(own))
+            own = policy(p.tree, obs[i]) * mask[i]
+            q = nets.critic.apply_first(
+                learner.critic.tree, batch.global_state, joint_actions.at[:, i].set(own)
+            )
             return deterministic_actor_loss(q)
 
         grads = jax.grad(loss_fn)(params)
         updates, opt = OPTIMIZER.update(grads, opt, params)
         params = jax.tree.map(jnp.add, params, updates)
-        return (params, opt), policy(params, obs[i]) * mask[i], {}
+        return (params, opt), policy(params.tree, obs[i]) * mask[i], {}
 
     order_key, step_key = jax.random.split(key)
     order = random_order(order_key, nets.n_agents, nets.config.harl_fixed_order)
@@ -224,7 +228,7 @@ def update(nets: HATD3Nets, learner: HATD3Learner, batch: Batch, key: jax.Array,
     next_actions, actions = jax.vmap(nets.all_policies)(both, jnp.stack([next_obs, obs]))
     learner, critic_loss = update_critic(nets, learner, batch, next_actions, noise_key, hp)
     joint = jnp.swapaxes(actions * nets.action_mask[:, None], 0, 1)  # [B, n_agents, A]
-    q_policy = nets.critic.apply_first(learner.critic, batch.global_state, joint)
+    q_policy = nets.critic.apply_first(learner.critic.tree, batch.global_state, joint)
     # one predicate for all runs: their step counts are equal, so the actors' update is skipped, not
     # computed and discarded, on the steps without one (`in_lockstep`)
     due = in_lockstep(actor_update_due(learner.step, nets.config.hatd3_policy_delay))

@@ -179,7 +179,7 @@ def test_evaluation_executes_the_candidate_the_critic_prefers():
     cand_key, _ = jax.random.split(sample_key)
     obs = jnp.broadcast_to(history[:, -1][:, None], (env.n_agents, k, env.obs_dim))
     cand = jax.vmap(policy.sample)(
-        learner.actor, obs, jnp.zeros((env.n_agents, k, 0)), jnp.ones((env.n_agents, k)),
+        learner.actor.tree, obs, jnp.zeros((env.n_agents, k, 0)), jnp.ones((env.n_agents, k)),
         jax.random.split(cand_key, env.n_agents),
     )  # fmt: skip
     joint = jnp.swapaxes(cand * jnp.asarray(env.action_mask)[:, None], 0, 1)

@@ -75,9 +75,10 @@ def test_one_bootstrap_call_over_both_batches_equals_two_calls():
     # and it is min over the two target critics of their values at the EMA policy's actions
     obs = jnp.swapaxes(batch.nstep_obs_history[..., -1, :], 0, 1)
     actions = (
-        jax.vmap(nets.policy.sample)(learner.actor_ema, obs, psi, masks, keys) * nets.action_mask[:, None]
+        jax.vmap(nets.policy.sample)(learner.actor_ema.tree, obs, psi, masks, keys)
+        * nets.action_mask[:, None]
     )
-    q = nets.critic.apply(learner.critic_target, batch.nstep_global_state, jnp.swapaxes(actions, 0, 1))
+    q = nets.critic.apply(learner.critic_target.tree, batch.nstep_global_state, jnp.swapaxes(actions, 0, 1))
     np.testing.assert_allclose(next_q, jnp.min(q, axis=0), rtol=1e-5, atol=1e-6)
 
 
@@ -115,7 +116,7 @@ def test_update_actors_moves_the_actions_toward_the_critics_preferred_action():
     keys = jax.random.split(jax.random.key(7), n)
 
     def distance(actor):
-        actions = jax.vmap(nets.policy.sample)(actor, obs, psi, masks, keys) * nets.action_mask[:, None]
+        actions = jax.vmap(nets.policy.sample)(actor.tree, obs, psi, masks, keys) * nets.action_mask[:, None]
         return float(jnp.mean(jnp.sum((jnp.swapaxes(actions, 0, 1) - target) ** 2, axis=(-2, -1))))
 
     moved, _ = step(learner, batch, batch.returns_to_go, psi, masks, jax.random.key(2), hp)
