@@ -8,8 +8,8 @@ the rate at update time instead, to an optimiser without injected hyperparameter
 numbers at float32 rounding, ~2e-6 relative after one chunk: this keeps them bit-identical.)
 The clip and Adam run on ONE raveled vector per parameter group (`flatten`): on a GPU, launch-bound at these
 network sizes, that is a few kernels per group instead of a few per leaf (BENCHMARKS.md). A learner that
-also STORES its parameters as one vector per group (`Flat`, CPIG's) writes them, their EMA and their targets
-with one kernel each as well.
+also STORES its parameters as one vector per group (`Flat`: CPIG, HATD3, CMAE) writes them, their EMA and
+their targets with one kernel each as well.
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ class Flat:
     `ravel_pytree`, so the clipped Adam of `adam` sees the same vector as before) along the last axis,
     leading axes (agents, seeds) kept. It is a pytree with one leaf, `flat`, so the Adam step, the
     parameter add and the EMA / target averages (`tree_ema`) are one elementwise pass over the vector each,
-    where a tree of L leaves took L kernels to write (BENCHMARKS.md, "What an update's launches move").
+    where a tree of L leaves took L kernels to write (BENCHMARKS.md, "Parameters stored as flat vectors").
     `.tree` gives the tree back, as slices of the vector, for the networks to apply; gradients through it
     come back as a Flat. The layout (tree structure and leaf shapes) is static."""
 

@@ -99,8 +99,8 @@ class HATD3Nets(NamedTuple):
     act_dim: int
     state_dim: int
 
-    def all_policies(self, actor: dict, obs: jax.Array) -> jax.Array:
-        """Stacked params, [n_agents, ..., obs_dim] -> [n_agents, ..., act_dim]."""
+    def all_policies(self, actor: Flat, obs: jax.Array) -> jax.Array:
+        """Per-agent parameter vectors [n_agents, P], [n_agents, ..., obs_dim] -> [n_agents, ..., act_dim]."""
         return jax.vmap(self.policy)(actor.tree, obs)
 
 
