@@ -1184,6 +1184,11 @@ def traffic_kind(op: str, op_name: str, callee: list[str]) -> str:
     return TRAFFIC_KINDS[3]
 
 
+def operand_names(args: str) -> list[str]:
+    """The `%name` operands of an instruction, from the text after its opcode's `(` (attributes left out)."""
+    return re.findall(r"%[\w.-]+", args.split("), ")[0])
+
+
 def sliced_reads(callee: list[str]) -> dict[int, int]:
     """Of a fused computation's parameters that it only slices (every use a `slice` or `dynamic-slice`),
     parameter index -> the bytes of those slices: what the fusion reads of such an operand (a network's
@@ -1195,7 +1200,7 @@ def sliced_reads(callee: list[str]) -> dict[int, int]:
             continue
         if m.group(3) == "parameter":
             params[m.group(1)] = int(m.group(4).split(")")[0])
-        for operand in re.findall(r"%[\w.-]+", m.group(4).split("), ")[0]):
+        for operand in operand_names(m.group(4)):
             uses.setdefault(operand, []).append((m.group(3), type_bytes(m.group(2))))
     return {
         index: sum(b for _, b in uses[name])
@@ -1229,7 +1234,7 @@ def traffic(hlo_text: str) -> dict[str, tuple[int, int]]:
             m = _DEF.match(line)
             if not m or m.group(3) not in _LAUNCH:
                 continue
-            operands = [types.get(a, "") for a in re.findall(r"%[\w.-]+", m.group(4).split("), ")[0])]
+            operands = [types.get(a, "") for a in operand_names(m.group(4))]
             callee = comps.get(next(iter(_CALLS.findall(line)), ""), [])
             sliced = sliced_reads(callee)
             reads = [sliced.get(i, type_bytes(t)) for i, t in enumerate(operands)]
@@ -1332,10 +1337,11 @@ def run_census_update(args: argparse.Namespace) -> list[dict]:
         for algo_name in args.algos:
             with threefry_lowering(args.threefry_lowering):
                 compiled = compiled_update(env_name, algo_name, args.seeds, overrides)
-            counts = {**count_ops(compiled.as_text()), **cost_columns(compiled)}
+            hlo_text = compiled.as_text()
+            counts = {**count_ops(hlo_text), **cost_columns(compiled)}
             rows.append({"env": env_name, "algo": algo_name, "seeds": args.seeds, **counts})
             if args.traffic:
-                traffic_tables.append(traffic_table(compiled.as_text(), f"{env_name} {algo_name}"))
+                traffic_tables.append(traffic_table(hlo_text, f"{env_name} {algo_name}"))
             print(f"[census] {env_name} {algo_name}: {counts}", file=sys.stderr, flush=True)
             if not lines:
                 lines = ["| env | algo | seeds | " + " | ".join(counts) + " |"]
