@@ -17,9 +17,7 @@ def params(key):
 def test_flat_is_the_raveled_tree_and_gives_the_tree_back_with_leading_axes():
     tree = params(jax.random.key(0))
     flat = Flat.of(tree)
-    np.testing.assert_array_equal(
-        flat.flat, ravel_pytree(tree)[0]
-    )  # ravel_pytree's order: Adam sees the same
+    np.testing.assert_array_equal(flat.flat, ravel_pytree(tree)[0])  # ravel_pytree's order, as Adam sees it
     assert jax.tree.structure(flat.tree) == jax.tree.structure(tree)
     jax.tree.map(np.testing.assert_array_equal, flat.tree, tree)
     # per agent: vmapped construction stacks the vector; .tree stacks every leaf the same way
@@ -37,9 +35,12 @@ def test_the_optimiser_and_averages_on_a_flat_tree_give_the_trees_numbers():
     (the step of a loss through `.tree`, gradients coming back as a Flat)."""
     tree = params(jax.random.key(2))
     target = params(jax.random.key(3))
-    loss = lambda p: sum(
-        jnp.sum((x - y) ** 2) for x, y in zip(jax.tree.leaves(p), jax.tree.leaves(target), strict=True)
-    )  # noqa: E731, E501
+
+    def loss(p):
+        return sum(
+            jnp.sum((x - y) ** 2) for x, y in zip(jax.tree.leaves(p), jax.tree.leaves(target), strict=True)
+        )
+
     tx = adam(0.5)  # a clip that binds: the global norm is far above 0.5
     lr = jnp.asarray(1e-2)
 
