@@ -16,6 +16,7 @@ Why it is safe to resume from whatever `latest` returns:
 A save that fails to write (disk full, permissions, I/O error) removes what it wrote and raises
 `outputs.WriteError`, one line with the space the state needs and the space free; orbax's own reports of
 the failure (tracebacks from its writer threads on stderr) are held back, since that line says it all.
+A restore that fails to read (damaged files) is one CheckpointError line in the same way.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ _STEP_DIR = re.compile(r"^step_(\d+)$")
 # How tensorstore (inside orbax) reports an OS error: "...: No space left on device [os_error_code='28']"
 _OS_ERROR = re.compile(r"os_error_code='(\d+)'")
 _WRITE_FAILURES = ("RESOURCE_EXHAUSTED", "PERMISSION_DENIED", "DATA_LOSS", "No space left on device")
+_READ_FAILURES = ("DATA_LOSS", "Error reading", "Error decoding", "Error opening", "error while reading")
 
 
 class CheckpointError(Exception):
@@ -188,7 +190,7 @@ def _write(ckpt_dir: Path, path: Path, saveable: dict[str, Any], meta: dict[str,
             finally:
                 checkpointer.close()
             if failure is not None:
-                _quiet_failed_writer_tasks()
+                _quiet_failed_orbax_tasks()
                 del checkpointer
                 gc.collect()
                 held.wait_quiet()
@@ -203,28 +205,48 @@ def _write(ckpt_dir: Path, path: Path, saveable: dict[str, Any], meta: dict[str,
     return failure
 
 
-class _FailedWriterTasks(logging.Filter):
-    """Drops asyncio's "Task/Future exception was never retrieved" reports of orbax writer tasks that failed
-    to write (they come when the tasks are collected, which may be at exit, after the one-line message)."""
+class _FailedOrbaxTasks(logging.Filter):
+    """Drops asyncio's "Task/Future exception was never retrieved" reports of orbax tasks that failed to
+    write (they come when the tasks are collected, which may be at exit, after the one-line message) and,
+    once a read has failed, of tasks that failed to read (`is_read_failure`)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.reads = False
 
     def filter(self, record: logging.LogRecord) -> bool:
         if not str(record.msg).split("\n", 1)[0].endswith("exception was never retrieved"):
             return True
         err = record.exc_info[1] if record.exc_info else None
-        return not (err is not None and is_write_failure(err))
+        return not (err is not None and (is_write_failure(err) or (self.reads and is_read_failure(err))))
 
 
-def _quiet_failed_writer_tasks() -> None:
-    """After a failed save, for the rest of the process: orbax's writer tasks keep failing in the background
-    for a while (tensorstore calls back into event loops orbax has closed: "RuntimeError: Event loop is
-    closed", printed through sys.excepthook), and asyncio reports their exceptions when it collects them;
-    a writer whose fragments' coroutines were made but never run (their event loop gone) leaves Python's
-    "coroutine '..write_fragment' was never awaited" warning for when they are collected, at exit. Those
-    reports are dropped; any other error or warning is printed as before."""
+def _quiet_failed_orbax_tasks(reads: bool = False) -> None:
+    """After a failed save (or, with `reads`, a failed restore), for the rest of the process: orbax's tasks
+    keep failing in the background for a while (tensorstore calls back into event loops orbax has closed:
+    "RuntimeError: Event loop is closed", printed through sys.excepthook), and asyncio reports their
+    exceptions when it collects them; a writer whose fragments' coroutines were made but never run (their
+    event loop gone) leaves Python's "coroutine '..write_fragment' was never awaited" warning for when they
+    are collected, at exit; after a failed read, its other read coroutines are closed when collected and
+    Python prints their errors ("Exception ignored in: <coroutine ... _read_array_index_and_device_put>",
+    through sys.unraisablehook). Those reports are dropped; any other error or warning is printed as
+    before."""
     logger = logging.getLogger("asyncio")
-    if any(isinstance(f, _FailedWriterTasks) for f in logger.filters):
+    ours = [f for f in logger.filters if isinstance(f, _FailedOrbaxTasks)]
+    if reads and not (ours and ours[0].reads):
+        previous_unraisable = sys.unraisablehook
+
+        def unraisablehook(unraisable: Any) -> None:  # a read coroutine closed when collected
+            if unraisable.exc_value is None or not is_read_failure(unraisable.exc_value):
+                previous_unraisable(unraisable)
+
+        sys.unraisablehook = unraisablehook
+    if ours:
+        ours[0].reads |= reads
         return
-    logger.addFilter(_FailedWriterTasks())
+    tasks = _FailedOrbaxTasks()
+    tasks.reads = reads
+    logger.addFilter(tasks)
     warnings.filterwarnings(
         "ignore", message=r"coroutine '[\w.<>]*write_fragment' was never awaited", category=RuntimeWarning
     )
@@ -247,6 +269,11 @@ def is_write_failure(err: BaseException) -> bool:
     """Whether a save failed because the filesystem refused a write (not a bug in what was saved)."""
     text = str(err)
     return isinstance(err, OSError) or bool(_OS_ERROR.search(text)) or any(w in text for w in _WRITE_FAILURES)
+
+
+def is_read_failure(err: BaseException) -> bool:
+    """Whether an orbax task's error is tensorstore's report of a read it could not make or decode."""
+    return any(w in str(err) for w in _READ_FAILURES)
 
 
 def write_failure_reason(err: BaseException) -> str:
@@ -331,17 +358,10 @@ def _prune(ckpt_dir: Path, keep: Path) -> None:
 
 
 def read_meta(path: Path) -> dict[str, Any]:
-    checkpointer = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
     try:
-        meta = checkpointer.restore(
-            path.absolute(), args=ocp.args.Composite(meta=ocp.args.JsonRestore())
-        ).meta
-    except Exception as err:  # orbax/tensorstore raise many types for a damaged directory
-        raise CheckpointError(
-            f"{path}: unreadable checkpoint metadata ({_one_line(err)}); refusing to resume"
-        ) from None
-    finally:
-        checkpointer.close()
+        meta = _orbax_restore(path, ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+    except _ReadFailure as err:  # orbax/tensorstore raise many types for a damaged directory
+        raise CheckpointError(f"{path}: unreadable checkpoint metadata ({err}); refusing to resume") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a cpig_jax checkpoint of format {FORMAT}; refusing to resume")
     return meta
@@ -419,16 +439,42 @@ def _as_stored(meta: dict[str, Any], template: Any) -> tuple[Any, tuple[int, int
 
 
 def _restore_arrays(path: Path, abstract: Any | None) -> Any:
-    checkpointer = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+    item = ocp.args.StandardRestore(abstract) if abstract is not None else ocp.args.StandardRestore()
     try:
-        item = ocp.args.StandardRestore(abstract) if abstract is not None else ocp.args.StandardRestore()
-        return checkpointer.restore(path.absolute(), args=ocp.args.Composite(state=item)).state
-    except Exception as err:
-        raise CheckpointError(
-            f"{path}: cannot read the saved state ({_one_line(err)}); refusing to resume"
-        ) from None
-    finally:
-        checkpointer.close()
+        return _orbax_restore(path, ocp.args.Composite(state=item)).state
+    except _ReadFailure as err:
+        raise CheckpointError(f"{path}: cannot read the saved state ({err}); refusing to resume") from None
+
+
+class _ReadFailure(Exception):
+    """orbax could not read a checkpoint item; the message is orbax's error, one line."""
+
+
+def _orbax_restore(path: Path, args: Any) -> Any:
+    """orbax's restore of `args` from `path`, or _ReadFailure with its error in one line.
+
+    As for a failed save (`_write`), stderr is held meanwhile: after a read of damaged bytes fails,
+    tensorstore's pending reads call back into the event loop orbax has closed and print tracebacks, and
+    asyncio reports the failed read tasks when it collects them. Those are dropped, since the caller's
+    one-line refusal says it all; on success whatever was printed is shown."""
+    held, failure = _Held(), None
+    with _held_stderr(held):
+        checkpointer = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+        try:
+            restored = checkpointer.restore(path.absolute(), args=args)
+        except Exception as err:
+            failure = _one_line(err)
+        finally:
+            checkpointer.close()
+        if failure is not None:
+            _quiet_failed_orbax_tasks(reads=True)
+            del checkpointer
+            gc.collect()
+            held.wait_quiet()
+    if failure is not None:
+        raise _ReadFailure(failure)
+    held.release()
+    return restored
 
 
 def read_arrays(path: Path) -> dict[str, np.ndarray]:

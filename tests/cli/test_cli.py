@@ -210,11 +210,15 @@ def test_sigint_saves_a_resumable_checkpoint(reference, tmp_path, cache_dir):
 
 
 @pytest.mark.slow
-def test_corrupt_checkpoint_is_refused_and_nothing_is_touched(reference, tmp_path, cache_dir):
+@pytest.mark.parametrize("damaged", ["largest file", "manifest.ocdbt"])
+def test_corrupt_checkpoint_is_refused_and_nothing_is_touched(reference, tmp_path, cache_dir, damaged):
+    """Damaged array bytes fail the checksum or the read, depending on where they land in orbax's files
+    (their layout varies from save to save); a damaged manifest fails the read. Either way: one line."""
     out = tmp_path / "corrupt"
     shutil.copytree(reference, out)
     state_dir = out / "checkpoints" / "step_400" / "state"
     data = max((p for p in state_dir.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    data = state_dir / damaged if damaged != "largest file" else data
     blob = bytearray(data.read_bytes())
     blob[len(blob) // 2 : len(blob) // 2 + 64] = bytes(range(64))  # damage that keeps the file's size
     data.write_bytes(bytes(blob))

@@ -3,6 +3,7 @@
 import gc
 import logging
 import sys
+import types
 import warnings
 
 import jax
@@ -119,7 +120,7 @@ def test_after_a_failed_save_only_the_failed_writers_reports_are_dropped(monkeyp
     retrieved", "Event loop is closed", an un-run fragment writer's "never awaited"): those go, so the CLI's
     one-line error stays one line; another coroutine's warning and other errors still show."""
     logger = logging.getLogger("asyncio")
-    ours = [f for f in logger.filters if not isinstance(f, checkpoint._FailedWriterTasks)]
+    ours = [f for f in logger.filters if not isinstance(f, checkpoint._FailedOrbaxTasks)]
     monkeypatch.setattr(logger, "filters", ours)  # this process's own filters come back afterwards
     monkeypatch.setattr(sys, "excepthook", sys.excepthook)
 
@@ -133,7 +134,7 @@ def test_after_a_failed_save_only_the_failed_writers_reports_are_dropped(monkeyp
     def warnings_of(name):
         with warnings.catch_warnings(record=True) as seen:
             warnings.simplefilter("default")
-            checkpoint._quiet_failed_writer_tasks()
+            checkpoint._quiet_failed_orbax_tasks()
             never_run(name)
             gc.collect()
         return [str(w.message) for w in seen if issubclass(w.category, RuntimeWarning)]
@@ -146,3 +147,28 @@ def test_after_a_failed_save_only_the_failed_writers_reports_are_dropped(monkeyp
     assert not all(f.filter(record) for f in logger.filters)
     record.exc_info = (ValueError, ValueError("a bug"), None)
     assert all(f.filter(record) for f in logger.filters)
+
+
+def test_after_a_failed_read_only_the_failed_readers_reports_are_dropped(monkeypatch):
+    """After a restore of damaged files fails, its other read tasks are reported when collected (asyncio's
+    "never retrieved", Python's "Exception ignored in" a closed read coroutine): those go; other errors and
+    other unraisables still show."""
+    logger = logging.getLogger("asyncio")
+    ours = [f for f in logger.filters if not isinstance(f, checkpoint._FailedOrbaxTasks)]
+    monkeypatch.setattr(logger, "filters", ours)
+    monkeypatch.setattr(sys, "excepthook", sys.excepthook)
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+    checkpoint._quiet_failed_orbax_tasks(reads=True)
+    read = Exception("Encountered error while reading array index: (slice(0, 4, 1),).")
+    message = "Task exception was never retrieved"
+    record = logging.LogRecord("asyncio", logging.ERROR, "", 0, message, (), None)
+    record.exc_info = (Exception, read, None)
+    assert not all(f.filter(record) for f in logger.filters)
+    record.exc_info = (ValueError, ValueError("a bug"), None)
+    assert all(f.filter(record) for f in logger.filters)
+    unraisable = types.SimpleNamespace(exc_value=read)
+    other = types.SimpleNamespace(exc_value=ValueError("a bug"))
+    sys.unraisablehook(unraisable)
+    sys.unraisablehook(other)
+    assert seen == [other]
