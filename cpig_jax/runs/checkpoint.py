@@ -232,8 +232,23 @@ def _quiet_failed_orbax_tasks(reads: bool = False) -> None:
     through sys.unraisablehook). Those reports are dropped; any other error or warning is printed as
     before."""
     logger = logging.getLogger("asyncio")
-    ours = [f for f in logger.filters if isinstance(f, _FailedOrbaxTasks)]
-    if reads and not (ours and ours[0].reads):
+    tasks = next((f for f in logger.filters if isinstance(f, _FailedOrbaxTasks)), None)
+    if tasks is None:  # the first failure: what every failure needs
+        tasks = _FailedOrbaxTasks()
+        logger.addFilter(tasks)
+        warnings.filterwarnings(
+            "ignore", message=r"coroutine '[\w.<>]*write_fragment' was never awaited", category=RuntimeWarning
+        )
+        previous = sys.excepthook
+
+        def excepthook(kind: type[BaseException], value: BaseException, tb: Any) -> None:
+            if isinstance(value, RuntimeError) and str(value) == "Event loop is closed":
+                return
+            previous(kind, value, tb)
+
+        sys.excepthook = excepthook
+    if reads and not tasks.reads:  # the first failed read: what only reads need
+        tasks.reads = True
         previous_unraisable = sys.unraisablehook
 
         def unraisablehook(unraisable: Any) -> None:  # a read coroutine closed when collected
@@ -241,23 +256,6 @@ def _quiet_failed_orbax_tasks(reads: bool = False) -> None:
                 previous_unraisable(unraisable)
 
         sys.unraisablehook = unraisablehook
-    if ours:
-        ours[0].reads |= reads
-        return
-    tasks = _FailedOrbaxTasks()
-    tasks.reads = reads
-    logger.addFilter(tasks)
-    warnings.filterwarnings(
-        "ignore", message=r"coroutine '[\w.<>]*write_fragment' was never awaited", category=RuntimeWarning
-    )
-    previous = sys.excepthook
-
-    def excepthook(kind: type[BaseException], value: BaseException, tb: Any) -> None:
-        if isinstance(value, RuntimeError) and str(value) == "Event loop is closed":
-            return
-        previous(kind, value, tb)
-
-    sys.excepthook = excepthook
 
 
 def state_bytes(saveable: dict[str, Any]) -> int:

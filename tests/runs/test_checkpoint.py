@@ -115,14 +115,30 @@ def test_damaged_bytes_or_metadata_are_refused(tmp_path):
         checkpoint.restore(path, template, IDENTITY)
 
 
-def test_after_a_failed_save_only_the_failed_writers_reports_are_dropped(monkeypatch):
+@pytest.fixture
+def asyncio_logger(monkeypatch):
+    """asyncio's logger without the checkpoint module's filters; this process's filters and hooks come back
+    afterwards."""
+    logger = logging.getLogger("asyncio")
+    others = [f for f in logger.filters if not isinstance(f, checkpoint._FailedOrbaxTasks)]
+    monkeypatch.setattr(logger, "filters", others)
+    monkeypatch.setattr(sys, "excepthook", sys.excepthook)
+    monkeypatch.setattr(sys, "unraisablehook", sys.unraisablehook)
+    return logger
+
+
+def shown(logger, err: BaseException) -> bool:
+    """Whether asyncio's "Task exception was never retrieved" report of `err` passes the logger's filters."""
+    message = "Task exception was never retrieved"
+    record = logging.LogRecord("asyncio", logging.ERROR, "", 0, message, (), None)
+    record.exc_info = (type(err), err, None)
+    return all(f.filter(record) for f in logger.filters)
+
+
+def test_after_a_failed_save_only_the_failed_writers_reports_are_dropped(asyncio_logger):
     """Once a save has failed, orbax's leftover writers report at exit (asyncio's "exception was never
     retrieved", "Event loop is closed", an un-run fragment writer's "never awaited"): those go, so the CLI's
     one-line error stays one line; another coroutine's warning and other errors still show."""
-    logger = logging.getLogger("asyncio")
-    ours = [f for f in logger.filters if not isinstance(f, checkpoint._FailedOrbaxTasks)]
-    monkeypatch.setattr(logger, "filters", ours)  # this process's own filters come back afterwards
-    monkeypatch.setattr(sys, "excepthook", sys.excepthook)
 
     def never_run(name):
         async def coroutine():
@@ -141,32 +157,20 @@ def test_after_a_failed_save_only_the_failed_writers_reports_are_dropped(monkeyp
 
     assert warnings_of("_write_array.<locals>.write_fragment") == []
     assert warnings_of("some_other_task") == ["coroutine 'some_other_task' was never awaited"]
-    message = "Task exception was never retrieved"
-    record = logging.LogRecord("asyncio", logging.ERROR, "", 0, message, (), None)
-    record.exc_info = (OSError, OSError(28, "No space left on device"), None)
-    assert not all(f.filter(record) for f in logger.filters)
-    record.exc_info = (ValueError, ValueError("a bug"), None)
-    assert all(f.filter(record) for f in logger.filters)
+    assert not shown(asyncio_logger, OSError(28, "No space left on device"))
+    assert shown(asyncio_logger, ValueError("a bug"))
 
 
-def test_after_a_failed_read_only_the_failed_readers_reports_are_dropped(monkeypatch):
+def test_after_a_failed_read_only_the_failed_readers_reports_are_dropped(asyncio_logger, monkeypatch):
     """After a restore of damaged files fails, its other read tasks are reported when collected (asyncio's
     "never retrieved", Python's "Exception ignored in" a closed read coroutine): those go; other errors and
     other unraisables still show."""
-    logger = logging.getLogger("asyncio")
-    ours = [f for f in logger.filters if not isinstance(f, checkpoint._FailedOrbaxTasks)]
-    monkeypatch.setattr(logger, "filters", ours)
-    monkeypatch.setattr(sys, "excepthook", sys.excepthook)
     seen = []
     monkeypatch.setattr(sys, "unraisablehook", seen.append)
     checkpoint._quiet_failed_orbax_tasks(reads=True)
     read = Exception("Encountered error while reading array index: (slice(0, 4, 1),).")
-    message = "Task exception was never retrieved"
-    record = logging.LogRecord("asyncio", logging.ERROR, "", 0, message, (), None)
-    record.exc_info = (Exception, read, None)
-    assert not all(f.filter(record) for f in logger.filters)
-    record.exc_info = (ValueError, ValueError("a bug"), None)
-    assert all(f.filter(record) for f in logger.filters)
+    assert not shown(asyncio_logger, read)
+    assert shown(asyncio_logger, ValueError("a bug"))
     unraisable = types.SimpleNamespace(exc_value=read)
     other = types.SimpleNamespace(exc_value=ValueError("a bug"))
     sys.unraisablehook(unraisable)
