@@ -132,6 +132,9 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line(
         "markers", "children_compile_fast: this module's child processes run XLA at LLVM level 0 (conftest)"
     )
+    config.addinivalue_line(
+        "markers", "compile_fast: this module's programs compile with most XLA optimisations off (conftest)"
+    )
     workerinput = getattr(config, "workerinput", None)
     if workerinput is not None:  # an xdist worker: use the controller's directory
         cache_dir = workerinput["jax_cache_dir"]
@@ -189,6 +192,18 @@ def _children_compile_fast(request: pytest.FixtureRequest):
     jax.devices()  # the backend reads XLA_FLAGS once, at its start
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("XLA_FLAGS", CHILD_XLA_FLAGS)
+        yield
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compile_fast(request: pytest.FixtureRequest):
+    """In a module marked `compile_fast`, the programs this process compiles, its module fixtures' included
+    (autouse fixtures start first within their scope), get most XLA optimisations off
+    (tests/fast_compile.py: `optimisations_off`)."""
+    if request.node.get_closest_marker("compile_fast") is None:
+        yield
+        return
+    with fast_compile.optimisations_off():
         yield
 
 

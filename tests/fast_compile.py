@@ -6,6 +6,14 @@
   machine, one `step_state` of each env: Hopper 17.6 s -> 13.9 s of compiling, Humanoid 8.5 s -> 5.8 s, 50
   steps after it 0.12 s -> 0.14 s and 0.09 s -> 0.10 s. Their checks are tolerances against a reference
   implementation, which the rounding of either level meets.
+- `optimisations_off`: for the test modules marked `compile_fast` (tests/conftest.py), whose time is XLA
+  compiling short programs checked against hand-worked values or within tolerances: every program compiled
+  inside it gets `jax_disable_most_optimizations` (LLVM level 0 and LLVM's expensive passes off, in the
+  compile options, so the persistent cache keeps them apart from the level-1 ones). Measured 2026-12-25,
+  each module alone with `-n 0` (docs/testing.md). A program compiled earlier in the process at the
+  suite's level is reused as it is (jit's in-memory cache does not key on the option), so a marked module
+  must pass at either level; `suite_level` compiles at the suite's level inside a marked module (for a test
+  that compares two programs bit for bit).
 - `child_xla_flags`: the XLA_FLAGS of the child processes of modules marked `children_compile_fast`
   (tests/conftest.py), which train a few hundred steps each (a 4-seed tiny CLI run of 400 steps: 46 s ->
   27 s).
@@ -13,8 +21,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import jax
@@ -42,3 +51,30 @@ def jit(fun: Callable, **kwargs: Any) -> Callable:
     if level_given():
         return jax.jit(fun, **kwargs)
     return jax.jit(fun, compiler_options=LEVEL_0, **kwargs)
+
+
+# jax_disable_most_optimizations as the two context managers below left it (jax.config has no public read
+# of a flag; only they change it in the suite)
+_disabled = [False]
+
+
+@contextlib.contextmanager
+def _most_optimizations_disabled(disabled: bool) -> Iterator[None]:
+    previous, _disabled[0] = _disabled[0], disabled and not level_given()
+    jax.config.update("jax_disable_most_optimizations", _disabled[0])
+    try:
+        yield
+    finally:
+        _disabled[0] = previous
+        jax.config.update("jax_disable_most_optimizations", previous)
+
+
+def optimisations_off() -> contextlib.AbstractContextManager[None]:
+    """Programs compiled inside it skip most XLA optimisations, unless the suite was started with a level
+    of its own."""
+    return _most_optimizations_disabled(True)
+
+
+def suite_level() -> contextlib.AbstractContextManager[None]:
+    """Programs compiled inside it get the suite's optimisations, also in a `compile_fast` module."""
+    return _most_optimizations_disabled(False)

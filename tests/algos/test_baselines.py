@@ -22,7 +22,10 @@ from cpig_jax.core.types import Trajectory, Transition
 from cpig_jax.nets.critics import TwinCritic
 from cpig_jax.nets.mlp import MLP
 from cpig_jax.rl import ppo, td
+from tests import fast_compile
 from tests.toy_env import ToyEnv
+
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
 
 SMALL = dict(harl_hidden=(8, 8), mappo_hidden=(8,))
 
@@ -121,7 +124,8 @@ def test_hatd3_under_the_run_vmap_skips_the_actor_update_instead_of_selecting_it
         jaxpr_run = str(jax.make_jaxpr(run_vmap(algo.update))(*args))
         jaxpr_plain = str(jax.make_jaxpr(jax.vmap(algo.update))(*args))
         assert (jaxpr_run.count(" cond["), jaxpr_plain.count(" cond[")) == (1, 0)
-        got, want = jax.jit(run_vmap(algo.update))(*args), jax.jit(jax.vmap(algo.update))(*args)
+        with fast_compile.suite_level():  # two programs compared bit for bit: equal at level 1, not at 0
+            got, want = jax.jit(run_vmap(algo.update))(*args), jax.jit(jax.vmap(algo.update))(*args)
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
             np.testing.assert_array_equal(a, b)
     # the AND over the runs, unbatched; unchanged where no run axis is bound

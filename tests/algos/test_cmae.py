@@ -22,6 +22,8 @@ from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
 from cpig_jax.core.types import Batch
 from envs.core import MultiAgentEnv
 
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
+
 
 def hand_hash() -> simhash.SimHash:
     """Two restricted spaces of a 3-D state, 2 bits each, with hand-chosen hyperplanes:

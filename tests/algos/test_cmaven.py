@@ -19,6 +19,8 @@ from cpig_jax.algos.cmaven.cem import cem_maximize, elites
 from cpig_jax.algos.cmaven.mixing import QMixer, monotonic_mix
 from tests.toy_env import ToyEnv
 
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
+
 # ----- CEM -----
 
 TARGETS = np.array([[0.5, -0.3, 0.8], [-0.9, 0.0, 0.2], [0.1, 0.7, -0.6], [0.95, -0.95, 0.4]], np.float32)

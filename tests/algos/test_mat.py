@@ -16,9 +16,12 @@ from cpig_jax.algos import mat
 from cpig_jax.core.config import Config, ConfigError, make_hparams, paper_config, validate
 from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
 from experiments.bench import iteration_config
+from tests import fast_compile
 from tests.algos import test_learning_baselines as baselines
 from tests.learning_utils import random_policy_return, train_evals
 from tests.toy_env import ToyEnv
+
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
 
 N_AGENTS, ACT_DIM, OBS_DIM = 3, 2, 4
 # Agent 0 has one actuator (a padded entry), agents 1 and 2 two, as the MuJoCo partitions pad.
@@ -256,8 +259,9 @@ LEARN = dict(
 
 @pytest.mark.slow
 def test_mat_learns_dense_navigation():
-    random_return = random_policy_return(envs.make("navigation"), episodes=256)
-    evals = train_evals(validate(Config(**LEARN)), 0, actor_lr=7e-4)
+    with fast_compile.suite_level():  # a learning run: its time is running, not compiling
+        random_return = random_policy_return(envs.make("navigation"), episodes=256)
+        evals = train_evals(validate(Config(**LEARN)), 0, actor_lr=7e-4)
     final = float(np.mean(evals[-baselines.LAST :]))
     print(f"mat: final {final:.2f} vs random {random_return:.2f}; curve {np.round(evals, 2).tolist()}")
     assert np.all(np.isfinite(evals))

@@ -9,6 +9,8 @@ from cpig_jax.core.config import Config, make_hparams
 from cpig_jax.core.trainer import make_trainer, push_history, seed_keys, stack_hparams
 from tests.toy_env import ToyEnv
 
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
+
 TINY = dict(
     n_envs=2,
     updates_per_step=2,

@@ -18,6 +18,8 @@ from cpig_jax.core.types import Transition
 from cpig_jax.rl.stochasticity import STD_DRAWS, STD_METRICS, STD_STATES, action_std
 from tests.toy_env import ToyEnv
 
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
+
 NETS = dict(
     actor_hidden=16, actor_layers=2, critic_hidden=(16, 16), code_dim=4, encoder_hidden=8,
     decoder_hidden=(8,), history_len=2, n_boundaries=10, eval_candidates=2, diffusion_steps=3,

@@ -20,6 +20,8 @@ from cpig_jax.algos.cpig.consistency import (
 )
 from cpig_jax.nets.mlp import MLP, mish
 
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
+
 OBS_DIM, ACT_DIM, CODE_DIM, BATCH = 5, 3, 4, 8
 SCHEDULE = ConsistencySchedule()
 NET = ConsistencyNet(act_dim=ACT_DIM, hidden=32)

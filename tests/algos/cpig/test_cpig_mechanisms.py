@@ -23,6 +23,8 @@ from cpig_jax.core.config import Config, make_hparams
 from cpig_jax.core.types import Transition
 from tests.toy_env import ToyEnv, ToyState
 
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
+
 TINY = dict(
     n_envs=4,
     eval_every=100,
