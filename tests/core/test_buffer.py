@@ -13,6 +13,8 @@ from cpig_jax.core.types import Transition
 from envs.core import TimeStep
 from tests.toy_env import ToyEnv
 
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
+
 GAMMA = 0.5
 
 

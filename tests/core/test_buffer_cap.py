@@ -17,6 +17,8 @@ from cpig_jax.runs.checkpoint import CheckpointError
 from tests.core.test_buffer import GAMMA, run
 from tests.toy_env import ToyEnv
 
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
+
 IDENTITY = {"env": "toy", "algo": "cpig", "config": {}}
 STEPS = 12  # three 4-step episodes of ToyEnv, one of them cut short by a terminal step
 TERMINATE_AT = (5,)

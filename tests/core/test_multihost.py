@@ -16,7 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.children_compile_fast  # tests/conftest.py: their children at LLVM level 0
+pytestmark = [
+    pytest.mark.children_compile_fast,  # tests/conftest.py: their children at LLVM level 0
+    pytest.mark.compile_fast,  # and this process's programs with most XLA optimisations off
+]
 
 ROOT = Path(__file__).resolve().parents[2]
 SEEDS = [0, 1, 2, 3]

@@ -7,6 +7,7 @@ import pytest
 
 from cpig_jax.core.config import Config, make_hparams
 from cpig_jax.core.trainer import make_trainer, push_history, seed_keys, stack_hparams
+from tests import fast_compile
 from tests.toy_env import ToyEnv
 
 pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
@@ -150,3 +151,22 @@ def test_a_training_chunk_compiles_once_per_program():
     other = trainer.init_batch(seed_keys([5, 6]), stack_hparams([make_hparams(config, actor_lr=1e-3)] * 2))
     trainer.train_chunk_batch(trainer.train_chunk_batch(other, False)[0], True)
     assert traces == first  # chex raises first if one more trace happens
+
+
+def test_this_module_compiles_with_most_optimisations_off_and_suite_level_restores_them():
+    """The `compile_fast` marker (tests/conftest.py) reaches the compile options of this module's programs."""
+    from jax._src import compiler  # what jit passes to XLA; no public API shows a program's options
+
+    def level() -> int:
+        options = compiler.get_compile_options(num_replicas=1, num_partitions=1)
+        return options.executable_build_options.debug_options.xla_backend_optimization_level
+
+    if fast_compile.level_given():
+        pytest.skip("the suite was started with an LLVM level of its own, which every program keeps")
+    assert level() == 0
+    with fast_compile.suite_level():
+        assert level() != 0
+        with fast_compile.optimisations_off():
+            assert level() == 0
+        assert level() != 0
+    assert level() == 0

@@ -12,6 +12,8 @@ import pytest
 import envs
 from envs.mpe import Navigation, NavigationState, Reference, ReferenceState, world
 
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
+
 
 def nav_state(agent_pos, landmark_pos, agent_vel=None) -> NavigationState:
     agent_pos = jnp.asarray(agent_pos, jnp.float32)

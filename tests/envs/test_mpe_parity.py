@@ -19,6 +19,8 @@ from envs.mpe import Navigation, NavigationState, Reference, ReferenceState
 mpe2 = pytest.importorskip("mpe2")
 from mpe2 import simple_reference_v3, simple_spread_v3  # noqa: E402
 
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
+
 ATOL = 1e-4
 EPISODE_LENGTH = 25
 

@@ -17,6 +17,8 @@ from cpig_jax.core.config import Config, make_hparams
 from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams
 from cpig_jax.nets.mlp import orthogonal, orthonormalize_columns
 
+pytestmark = pytest.mark.compile_fast  # tests/conftest.py: most XLA optimisations off
+
 LAPACK_QR = 'custom_call_target="lapack_sgeqrf'  # (metadata names test functions: match the call)
 
 
