@@ -53,20 +53,17 @@ def jit(fun: Callable, **kwargs: Any) -> Callable:
     return jax.jit(fun, compiler_options=LEVEL_0, **kwargs)
 
 
-# jax_disable_most_optimizations as the two context managers below left it (jax.config has no public read
-# of a flag; only they change it in the suite)
-_disabled = [False]
+DISABLE_FLAG = "jax_disable_most_optimizations"
 
 
 @contextlib.contextmanager
 def _most_optimizations_disabled(disabled: bool) -> Iterator[None]:
-    previous, _disabled[0] = _disabled[0], disabled and not level_given()
-    jax.config.update("jax_disable_most_optimizations", _disabled[0])
+    previous = jax.config.values[DISABLE_FLAG]  # a bool flag: no attribute of jax.config reads it
+    jax.config.update(DISABLE_FLAG, disabled and not level_given())
     try:
         yield
     finally:
-        _disabled[0] = previous
-        jax.config.update("jax_disable_most_optimizations", previous)
+        jax.config.update(DISABLE_FLAG, previous)
 
 
 def optimisations_off() -> contextlib.AbstractContextManager[None]:
