@@ -16,16 +16,20 @@ evaluations; random = -24.41 (256 episodes). Wall times: the first with 1-2 othe
 | cpig_dm    |    17,600 | 3,000                    |       -20.04 |       -20.48 |  45 / 103 |
 | cpig_dpm   |    17,600 | 3,000                    |       -19.78 |       -20.91 |  46 / 71 |
 (cpig_dm / cpig_dpm with 10 evaluation candidates instead of 50, 2026-12-22, seeds 0 and 1 vmapped:
--20.50 / -21.27 and -20.02 / -20.83.)
+-20.50 / -21.27 and -20.02 / -20.83. 2026-12-25, the suite's XLA flags, seeds 0 and 1 vmapped
+(`experiments/sweep_learning_test.py`): cpig_dm with N = 5 -20.64 / -21.53 in 157 s, with N = 3 (the
+test's now) -20.61 / -21.57 in 117 s; cpig_dpm -20.07 / -21.04 in 147 s (N = 3 there: -20.93 / -21.09 in
+151 s, as its sampler takes `dpm_steps` = 2 steps whatever N is).)
 | cmae       |    17,600 | 8,000 critic / 4,000 actor, x 2 learners | -20.80 |     - | 385 |
 (cmae: 2026-12-15, its two learners make twice HATD3's updates; wall with load ~10 on the 2 cores, 214 s of it
 compiling; seed 1 not measured.)
 
-| cmaven     |    17,600 | 4,000                    |       -21.12 |       -21.43 |      157 |
-(cmaven, 2026-12-18, twin utility + mixer sets and 4 updates per iteration: seeds 0-7 -21.12, -21.43,
--20.94, -20.98, -20.77, -21.32, -20.09, -20.96 vmapped side by side; the lone seed-0 test run passes in
-157 s with one other job. With one set or 2 updates per iteration it stayed below the margin:
-docs/algorithms.md, "CMAVEN on dense Navigation".)
+| cmaven     |    17,600 | 4,000                    |       -20.88 |       -21.66 |       66 |
+(cmaven, 2026-12-18, twin utility + mixer sets and 4 updates per iteration, CEM 32 samples / 4 elites: seeds
+0-7 -21.12, -21.43, -20.94, -20.98, -20.77, -21.32, -20.09, -20.96 vmapped side by side. With one set or 2
+updates per iteration it stayed below the margin: docs/algorithms.md, "CMAVEN on dense Navigation".
+2026-12-25, the suite's XLA flags, seeds 0 and 1 vmapped (`experiments/sweep_learning_test.py`): CEM 32 / 4
+-21.49 and -21.68 in 89 s, CEM 16 / 3 (the test's now) -20.88 and -21.66 in 66 s.)
 
 Each test (seed 0) asserts final > random + 2.5; the smallest margin seen over both seeds is 3.4 (CMAVEN's:
 2.98).
@@ -61,15 +65,17 @@ SETTINGS = {
     "cpig_wo_cp": dict(OFF_POLICY, **CPIG_NETS, batch_size=128, updates_per_step=3, alpha=0.1),
     # Diffusion-QL's N = 5 denoising steps (the default 10 is twice as slow on CPU), batch 64; the evaluation
     # picks among 10 candidate actions instead of 50 (each candidate costs N network passes: 50 took a
-    # quarter of the test's time evaluating).
-    "cpig_dm": DIFFUSION,
+    # quarter of the test's time evaluating). CPIG-DM's sampler runs N steps, so its test takes N = 3
+    # (learns as well as 5, a quarter faster: table above); CPIG-DPM's runs `dpm_steps` whatever N is.
+    "cpig_dm": dict(DIFFUSION, diffusion_steps=3),
     "cpig_dpm": DIFFUSION,
-    # CMAVEN: 64-wide utilities, batch 64, 4 updates per iteration, CEM 32 samples / 4 elites (FACMAC's
-    # 64 / 6 cost twice as much on CPU), twin utility + mixer sets and the mixer's small weight-hypernetwork
-    # init (the defaults).
+    # CMAVEN: 64-wide utilities, batch 64, 4 updates per iteration, CEM 16 samples / 3 elites (FACMAC's
+    # 64 / 6 cost four times as much on CPU: the target's CEM over the utilities is 40% of a chunk at 32
+    # samples; 16 / 3 learns as well as 32 / 4, table above), twin utility + mixer sets and the mixer's
+    # small weight-hypernetwork init (the defaults).
     "cmaven": dict(
-        OFF_POLICY, cmaven_hidden=(64, 64), batch_size=64, updates_per_step=4, cmaven_cem_samples=32,
-        cmaven_cem_elites=4,
+        OFF_POLICY, cmaven_hidden=(64, 64), batch_size=64, updates_per_step=4, cmaven_cem_samples=16,
+        cmaven_cem_elites=3,
     ),
     # HATD3's settings (its task learner makes the same updates as HATD3's test); the exploration probability
     # decays from 1 to 0.1 over the first half of the run.
