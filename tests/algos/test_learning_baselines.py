@@ -32,7 +32,7 @@ updates per iteration it stayed below the margin: docs/algorithms.md, "CMAVEN on
 -21.49 and -21.68 in 89 s, CEM 16 / 3 (the test's now) -20.88 and -21.66 in 66 s.)
 
 Each test (seed 0) asserts final > random + 2.5; the smallest margin seen over both seeds is 3.4 (CMAVEN's:
-2.98).
+2.75, seed 1 at CEM 16 / 3).
 """
 
 from __future__ import annotations
@@ -70,9 +70,9 @@ SETTINGS = {
     "cpig_dm": dict(DIFFUSION, diffusion_steps=3),
     "cpig_dpm": DIFFUSION,
     # CMAVEN: 64-wide utilities, batch 64, 4 updates per iteration, CEM 16 samples / 3 elites (FACMAC's
-    # 64 / 6 cost four times as much on CPU: the target's CEM over the utilities is 40% of a chunk at 32
-    # samples; 16 / 3 learns as well as 32 / 4, table above), twin utility + mixer sets and the mixer's
-    # small weight-hypernetwork init (the defaults).
+    # 64 / 6 cost twice as much on CPU as 32 / 4, whose CEM over the utilities inside the update is 40% of a
+    # learning chunk; 16 / 3 learns as well as 32 / 4 and runs the test a quarter faster: table above), twin
+    # utility + mixer sets and the mixer's small weight-hypernetwork init (the defaults).
     "cmaven": dict(
         OFF_POLICY, cmaven_hidden=(64, 64), batch_size=64, updates_per_step=4, cmaven_cem_samples=16,
         cmaven_cem_elites=3,
