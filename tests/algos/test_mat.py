@@ -246,14 +246,17 @@ def test_trainer_chunk_updates_mat_and_acts_inside_the_box():
 
 # ---------------------------------------------------------------- learning on dense Navigation
 
-# MAT's MPE settings (lr 7e-4, 10 epochs, 1 minibatch, clip 0.05, n_block 1, 1 head, 25-step rollouts) with
-# n_embd 32 instead of 64 (half the CPU time of the PPO update, which dominates), 16 envs and 200k steps
-# (500 rollouts x 10 epochs). Measured (CPU, 2-core machine, 2026-12-22, nothing else running): final
-# -20.50 / -19.78 / -20.29 for seeds 0 / 1 / 2 against random -24.41 (margins 3.9 / 4.6 / 4.1), 43-47 s each;
-# 32 envs x 400k steps (MAPPO's learning-test loop) gave -20.00 for seed 0 in three times the time.
+# MAT's MPE settings (lr 7e-4, 1 minibatch, clip 0.05, n_block 1, 1 head, 25-step rollouts) with n_embd 32
+# instead of 64 and 5 PPO epochs instead of 10 (the PPO update dominates the CPU time: each halves it), 16
+# envs and 200k steps (500 rollouts x 5 epochs). Measured (CPU, 2-core machine, seeds 0 / 1 / 2 against
+# random -24.41): with 10 epochs -20.50 / -19.78 / -20.29 (2026-12-22, 43-47 s each); 2026-12-25, the suite's
+# XLA flags, the three seeds vmapped: 10 epochs -20.19 / -20.04 / -21.25 in 106 s, 5 epochs (the test's)
+# -19.69 / -19.51 / -21.13 in 64 s (margins 4.7 / 4.9 / 3.3); 160k steps at 10 epochs -20.90 / -21.14 /
+# -20.45 in 96 s. 32 envs x 400k steps (MAPPO's learning-test loop) gave -20.00 for seed 0 in three times
+# the time.
 LEARN = dict(
     env="navigation", algo="mat", n_envs=16, mat_rollout_length=25, eval_every=10_000, eval_episodes=64,
-    total_steps=200_000, mat_n_embd=32,
+    total_steps=200_000, mat_n_embd=32, mat_epochs=5,
 )  # fmt: skip
 
 
