@@ -19,7 +19,8 @@ evaluations; random = -24.41 (256 episodes). Wall times: the first with 1-2 othe
 -20.50 / -21.27 and -20.02 / -20.83. 2026-12-25, the suite's XLA flags, seeds 0 and 1 vmapped
 (`experiments/sweep_learning_test.py`): cpig_dm with N = 5 -20.64 / -21.53 in 157 s, with N = 3 (the
 test's now) -20.61 / -21.57 in 117 s; cpig_dpm -20.07 / -21.04 in 147 s (N = 3 there: -20.93 / -21.09 in
-151 s, as its sampler takes `dpm_steps` = 2 steps whatever N is).)
+151 s, as its sampler takes `dpm_steps` = 2 steps whatever N is), at batch 32 (the test's now) -21.11 /
+-21.25 in 98 s.)
 | cmae       |    17,600 | 8,000 critic / 4,000 actor, x 2 learners | -20.80 |     - | 385 |
 (cmae: 2026-12-15, its two learners make twice HATD3's updates; wall with load ~10 on the 2 cores, 214 s of it
 compiling; seed 1 not measured.)
@@ -62,13 +63,16 @@ SETTINGS = {
     # Temperature lr 10x HARL's so that exploration anneals within the short run.
     "hasac": dict(OFF_POLICY, harl_hidden=(64, 64), batch_size=128, updates_per_step=4, hasac_alpha_lr=3e-3),
     # alpha as its spec's defaults (algos/cpig.py) give w/o-CP (its MSE reference loss at alpha 1: -23.19).
-    "cpig_wo_cp": dict(OFF_POLICY, **CPIG_NETS, batch_size=128, updates_per_step=3, alpha=0.1),
+    # Batch 64 (2026-12-25, seeds 0 and 1 vmapped as below: -20.09 / -21.41 in 47 s; batch 128 -20.51 / -21.38
+    # in 56 s).
+    "cpig_wo_cp": dict(OFF_POLICY, **CPIG_NETS, batch_size=64, updates_per_step=3, alpha=0.1),
     # Diffusion-QL's N = 5 denoising steps (the default 10 is twice as slow on CPU), batch 64; the evaluation
     # picks among 10 candidate actions instead of 50 (each candidate costs N network passes: 50 took a
     # quarter of the test's time evaluating). CPIG-DM's sampler runs N steps, so its test takes N = 3
-    # (learns as well as 5, a quarter faster: table above); CPIG-DPM's runs `dpm_steps` whatever N is.
+    # (learns as well as 5, a quarter faster: table above); CPIG-DPM's runs `dpm_steps` whatever N is, and
+    # its test takes batch 32 (a third faster, table above).
     "cpig_dm": dict(DIFFUSION, diffusion_steps=3),
-    "cpig_dpm": DIFFUSION,
+    "cpig_dpm": dict(DIFFUSION, batch_size=32),
     # CMAVEN: 64-wide utilities, batch 64, 4 updates per iteration, CEM 16 samples / 3 elites (FACMAC's
     # 64 / 6 cost twice as much on CPU as 32 / 4, whose CEM over the utilities inside the update is 40% of a
     # learning chunk; 16 / 3 learns as well as 32 / 4 and runs the test a quarter faster: table above), twin
@@ -77,10 +81,11 @@ SETTINGS = {
         OFF_POLICY, cmaven_hidden=(64, 64), batch_size=64, updates_per_step=4, cmaven_cem_samples=16,
         cmaven_cem_elites=3,
     ),
-    # HATD3's settings (its task learner makes the same updates as HATD3's test); the exploration probability
-    # decays from 1 to 0.1 over the first half of the run.
+    # HATD3's settings but batch 64 (its task learner makes as many updates as HATD3's test; 2026-12-25, seeds
+    # 0 and 1 vmapped as below: -19.49 / -20.71 in 41 s, at HATD3's batch 128 -20.66 / -20.82 in 57 s); the
+    # exploration probability decays from 1 to 0.1 over the first half of the run.
     "cmae": dict(
-        OFF_POLICY, harl_hidden=(64, 64), batch_size=128, updates_per_step=8, cmae_explore_decay_steps=8000
+        OFF_POLICY, harl_hidden=(64, 64), batch_size=64, updates_per_step=8, cmae_explore_decay_steps=8000
     ),
     "mappo": dict(
         env="navigation", n_envs=32, mappo_rollout_length=25, eval_every=20_000, eval_episodes=64,
