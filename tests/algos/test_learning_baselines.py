@@ -33,7 +33,8 @@ updates per iteration it stayed below the margin: docs/algorithms.md, "CMAVEN on
 -21.49 and -21.68 in 89 s, CEM 16 / 3 (the test's now) -20.88 and -21.66 in 66 s.)
 
 Each test (seed 0) asserts final > random + 2.5. The smallest margins over both seeds at the tests' settings:
-CMAVEN 2.75, CPIG w/o CP 3.00, CPIG-DPM 3.16 (seed 1 each, 2026-12-25), the others about 3.4 or more.
+CMAVEN 2.75, CPIG-DM 2.84, CPIG w/o CP 3.00, CPIG-DPM 3.16 (seed 1 each, 2026-12-25), the others about 3.4 or
+more.
 """
 
 from __future__ import annotations
