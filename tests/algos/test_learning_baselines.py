@@ -25,10 +25,11 @@ test's now) -20.61 / -21.57 in 117 s; cpig_dpm -20.07 / -21.04 in 147 s (N = 3 t
 (cmae: 2026-12-15, its two learners make twice HATD3's updates; wall with load ~10 on the 2 cores, 214 s of it
 compiling; seed 1 not measured.)
 
-| cmaven     |    17,600 | 4,000                    |       -20.88 |       -21.66 |       66 |
+| cmaven     |    17,600 | 4,000                    |       -21.12 |       -21.43 |      157 |
 (cmaven, 2026-12-18, twin utility + mixer sets and 4 updates per iteration, CEM 32 samples / 4 elites: seeds
-0-7 -21.12, -21.43, -20.94, -20.98, -20.77, -21.32, -20.09, -20.96 vmapped side by side. With one set or 2
-updates per iteration it stayed below the margin: docs/algorithms.md, "CMAVEN on dense Navigation".
+0-7 -21.12, -21.43, -20.94, -20.98, -20.77, -21.32, -20.09, -20.96 vmapped side by side; the lone seed-0 test
+run passed in 157 s with one other job. With one set or 2 updates per iteration it stayed below the margin:
+docs/algorithms.md, "CMAVEN on dense Navigation".
 2026-12-25, the suite's XLA flags, seeds 0 and 1 vmapped (`experiments/sweep_learning_test.py`): CEM 32 / 4
 -21.49 and -21.68 in 89 s, CEM 16 / 3 (the test's now) -20.88 and -21.66 in 66 s.)
 
