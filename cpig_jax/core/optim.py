@@ -9,7 +9,8 @@ numbers at float32 rounding, ~2e-6 relative after one chunk: this keeps them bit
 The clip and Adam run on ONE raveled vector per parameter group (`flatten`): on a GPU, launch-bound at these
 network sizes, that is a few kernels per group instead of a few per leaf (BENCHMARKS.md). A learner that
 also STORES its parameters as one vector per group (`Flat`: CPIG, HATD3, CMAE) writes them, their EMA and
-their targets with one kernel each as well.
+their targets with one kernel each as well in the CPU's compiled program; on an H200 that storage made
+CPIG's training iteration 3% slower, not faster (BENCHMARKS.md, 2026-12-25).
 """
 
 from __future__ import annotations
