@@ -257,22 +257,14 @@ def test_checkpoint_of_another_run_is_refused(reference, tmp_path, capsys, key, 
     assert snapshot(out) == before
 
 
-@pytest.mark.parametrize(
-    "args, words",
-    [
-        (["--env", "nope"], ["env", "nope", "navigation"]),
-        (["--env", "navigation", "--steps", "-5"], ["--steps", "-5", ">= 1"]),
-        (["--env", "navigation", "--set", "lr=abc"], ["lr", "actor_lr", "critic_lr"]),
-        (["--env", "navigation", "--set", "actor_lr=abc"], ["actor_lr", "abc", "number"]),
-        (["--env", "navigation", "--set", "no_such_key=1"], ["no_such_key", "allowed keys", "batch_size"]),
-    ],
-)
-def test_bad_values_exit_2_with_one_line(tmp_path, cache_dir, args, words):
-    rc, _, err = run_cli([*args, "--out", tmp_path / "never"], cache_dir, timeout=120)
+def test_a_bad_value_exits_2_with_one_line_from_the_process(tmp_path, cache_dir):
+    """The real process: exit status 2, one line on stderr, no traceback, nothing written (the other bad
+    values below go through the same `main` in this process)."""
+    rc, _, err = run_cli(["--env", "nope", "--out", tmp_path / "never"], cache_dir, timeout=120)
     assert rc == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in err, err
-    for word in words:
+    for word in ["env", "nope", "navigation"]:
         assert word in lines[0], (word, lines[0])
     assert not (tmp_path / "never").exists()
 
@@ -280,6 +272,10 @@ def test_bad_values_exit_2_with_one_line(tmp_path, cache_dir, args, words):
 @pytest.mark.parametrize(
     "args, words",
     [
+        (["--env", "navigation", "--steps", "-5"], ["--steps", "-5", ">= 1"]),
+        (["--env", "navigation", "--set", "lr=abc"], ["lr", "actor_lr", "critic_lr"]),
+        (["--env", "navigation", "--set", "actor_lr=abc"], ["actor_lr", "abc", "number"]),
+        (["--env", "navigation", "--set", "no_such_key=1"], ["no_such_key", "allowed keys", "batch_size"]),
         (["--env", "navigation", "--sweep", "n_envs=1,2"], ["n_envs", "sweepable", "actor_lr"]),
         (["--env", "navigation", "--sweep", "gamma=0.9,1.5"], ["gamma", "1.5", "(0, 1)"]),
         (["--env", "navigation", "--seeds", "two"], ["--seeds", "two"]),
@@ -292,11 +288,11 @@ def test_bad_values_exit_2_with_one_line(tmp_path, cache_dir, args, words):
         (["--resume", "."], ["config.json"]),
     ],
 )
-def test_more_bad_values_exit_2_with_one_line(tmp_path, capsys, args, words):
+def test_bad_values_exit_2_with_one_line(tmp_path, capsys, args, words):
     rc, _, err = run_main([*args, "--out", tmp_path / "never"] if "--env" in args else args, capsys)
     assert rc == 2
     lines = err.strip().splitlines()
-    assert len(lines) == 1, err
+    assert len(lines) == 1 and "Traceback" not in err, err
     for word in words:
         assert word in lines[0], (word, lines[0])
     assert not (tmp_path / "never").exists()
