@@ -3,6 +3,8 @@
     python experiments/device_run.py PRESET [--budget-s 540] [--out DIR] [--algos A,B] [--dry-run]
     python experiments/device_run.py PRESET --detach [--budget-s 1500] [--run-dir DIR]
     python experiments/device_run.py --collect DIR [--wait-s 540] [--out DIR]
+    python experiments/device_run.py --make-baseline COMMIT [--baseline .baseline]
+    python experiments/device_run.py PRESET --baseline .baseline [--rounds 2]
     python experiments/device_run.py --list
 
 On the device machine, from the repository root (or a clean copy of it), with the wheels of the packages its
@@ -29,6 +31,16 @@ folder>`, seeded with a copy of the committed cells, which the reproduction skip
 by this run are packed. Later commands on the same warm machine call `--collect <run-dir> --wait-s S`: it
 waits up to S seconds for the run to finish, then copies its summary, its logs (`logs.tgz`) and its results
 (`results.tgz`, or `results_partial.tgz` of the cells so far while it still runs) into `--out`.
+
+A speed change is measured against the code before it on ONE warm machine, runs alternated: the same card
+type differs by several percent between machines, and a run's timings drift on one machine. On the
+development machine `--make-baseline COMMIT` writes that commit's `cpig_jax/`, `envs/` and `experiments/`
+into `--baseline` (default `.baseline/`, ignored by git; carry it to the device). `PRESET --baseline DIR
+--rounds N` then runs each of the preset's jobs 2N times one after the other, from this tree and from DIR
+(its own working directory and first on PYTHONPATH) in the order tree, baseline, baseline, tree, ... (drift
+cancels in the means), named `<job>.tree<k>` / `<job>.base<k>`, each writing under `<out>/tree<k>/` or
+`<out>/base<k>/`.
+Only timing jobs take a baseline: a preset with reproduction jobs is refused.
 """
 
 from __future__ import annotations
@@ -59,6 +71,7 @@ class Job:
     argv: tuple[str, ...]
     budgeted: bool = False  # takes --budget-s (reproduce.py)
     env: tuple[tuple[str, str], ...] = ()  # extra environment variables of this job (e.g. XLA_FLAGS)
+    tree: str | None = None  # another code tree (--baseline): working directory, first on PYTHONPATH
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,7 +156,7 @@ PRESETS: dict[str, Preset] = {
         (
             Job("cells", (*REPRODUCE, "table1", "--smoke", "--envs", "navigation", "--algos", "hatd3",
                           "--steps", "200", "--seeds", "1", "--out", "{out}/cells", *NO_MD), budgeted=True),
-            Job("run", (PY, "-c", "print('hello from the device')")),
+            Job("run", (PY, "-c", "import os; print('hello from the device in', os.getcwd())")),
         ),
     ),
     "speed": Preset(
@@ -274,10 +287,15 @@ def run_jobs(preset: Preset, env: dict, out: Path, budget_s: float) -> list[tupl
         handle.write("$ " + " ".join(argv) + "\n")
         handle.flush()
         job_env = {**env, **dict(job.env)}
+        if job.tree is not None:  # the other tree's packages in place of this repository's
+            paths = job_env["PYTHONPATH"].split(os.pathsep)
+            job_env["PYTHONPATH"] = os.pathsep.join(job.tree if x == str(REPO) else x for x in paths)
+            handle.write(f"# code tree {job.tree}\n")
         if job.env:
             handle.write("".join(f"# {k}={v}\n" for k, v in job.env))
-            handle.flush()
-        proc = subprocess.Popen(argv, cwd=REPO, env=job_env, stdout=handle, stderr=subprocess.STDOUT)
+        handle.flush()
+        cwd = job.tree or REPO
+        proc = subprocess.Popen(argv, cwd=cwd, env=job_env, stdout=handle, stderr=subprocess.STDOUT)
         procs.append((job, proc, time.monotonic(), log, handle))
         if preset.sequential:
             results.append(wait_job(*procs.pop(), deadline))
@@ -354,10 +372,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--run-dir", type=Path, default=None, help="a detached run's folder")
     p.add_argument("--collect", type=Path, default=None, metavar="RUN_DIR", help="a detached run's results")
     p.add_argument("--wait-s", type=float, default=0.0, help="with --collect: wait this long for the end")
+    p.add_argument("--baseline", type=Path, default=None, help="another code tree to alternate with")
+    p.add_argument("--rounds", type=int, default=2, help="with --baseline: runs per tree (default 2)")
+    p.add_argument("--make-baseline", metavar="COMMIT", default=None, help="write COMMIT's code tree")
     p.add_argument("--isolated", action="store_true", help=argparse.SUPPRESS)  # the detached child
     args = p.parse_args(argv)
     if args.collect is not None:
         return collect(args.collect, args.out, args.wait_s)
+    if args.make_baseline is not None:
+        return make_baseline(args.make_baseline, args.baseline or REPO / ".baseline")
     if args.list or args.preset is None:
         for name, preset in PRESETS.items():
             print(f"{name}: {preset.description}")
@@ -373,6 +396,8 @@ def main(argv: list[str] | None = None) -> int:
         "--algos": args.algos, "--envs": args.envs, "--seeds": args.seeds, "--first-seed": args.first_seed
     }  # fmt: skip
     preset = with_options(preset, reproduce_options)
+    if args.baseline is not None:
+        preset = with_baseline(preset, args.baseline, args.rounds)
     if args.detach and not args.dry_run:
         return detach(args, argv if argv is not None else sys.argv[1:])
     if args.isolated:
@@ -414,6 +439,49 @@ def with_options(preset: Preset, options: dict[str, str | None]) -> Preset:
                 argv = [*drop_option(argv, name), name, value]
         jobs.append(dataclasses.replace(job, argv=tuple(argv)))
     return dataclasses.replace(preset, jobs=tuple(jobs))
+
+
+def with_baseline(preset: Preset, tree: Path, rounds: int) -> Preset:
+    """The preset's jobs run 2 x `rounds` times, one after the other: from this tree and from `tree`
+    alternately, tree / baseline / baseline / tree / ... (module docstring)."""
+    budgeted = [job.name for job in preset.jobs if job.budgeted]
+    if budgeted:
+        raise SystemExit(
+            f"--baseline: timing jobs only; this preset's {', '.join(budgeted)} run reproduction cells "
+            "(pick timing jobs with --jobs, e.g. the bench and train jobs)"
+        )
+    if rounds < 1:
+        raise SystemExit(f"--rounds={rounds}: must be >= 1")
+    if not (tree / "cpig_jax").is_dir():
+        raise SystemExit(f"--baseline {tree}: no cpig_jax/ there (make one with --make-baseline COMMIT)")
+    jobs = []
+    for k in range(1, rounds + 1):
+        order = ("tree", "base") if k % 2 else ("base", "tree")
+        for job in preset.jobs:
+            for label in order:
+                argv = tuple(a.replace("{out}", f"{{out}}/{label}{k}") for a in job.argv)
+                where = str(tree.resolve()) if label == "base" else None
+                jobs.append(dataclasses.replace(job, name=f"{job.name}.{label}{k}", argv=argv, tree=where))
+    return dataclasses.replace(preset, jobs=tuple(jobs), sequential=True)
+
+
+def make_baseline(commit: str, tree: Path) -> int:
+    """`commit`'s cpig_jax/, envs/ and experiments/ written into `tree` (created; refused if it holds
+    files), for `--baseline`."""
+    if tree.exists() and any(tree.iterdir()):
+        raise SystemExit(f"--make-baseline: {tree} is not empty; remove it or pass another --baseline")
+    tree.mkdir(parents=True, exist_ok=True)
+    archive = subprocess.run(
+        ["git", "archive", "--format=tar", commit, "cpig_jax", "envs", "experiments"],
+        cwd=REPO,
+        capture_output=True,
+    )
+    if archive.returncode != 0:
+        tree.rmdir()
+        raise SystemExit(f"--make-baseline {commit}: {archive.stderr.decode().strip()}")
+    subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, check=True)
+    print(f"[device_run] {commit} written to {tree}; carry it and pass --baseline {tree}", flush=True)
+    return 0
 
 
 def only_jobs(preset: Preset, names: str) -> Preset:

@@ -166,3 +166,42 @@ def test_the_precision_preset_times_every_matmul_precision_one_after_the_other()
     assert [j.name for j in preset.jobs] == [f"train-{p}" for p in MATMUL_PRECISIONS]
     for job, precision in zip(preset.jobs, MATMUL_PRECISIONS, strict=True):
         assert f"matmul_precision={precision}" in job.argv and f"{{out}}/train-{precision}.md" in job.argv
+
+
+def test_a_baseline_tree_alternates_with_this_one_and_runs_from_its_own_directory(tmp_path):
+    base = tmp_path / "base"
+    run = [sys.executable, "experiments/device_run.py"]
+    made = subprocess.run([*run, "--make-baseline", "HEAD", "--baseline", str(base)], cwd=REPO, text=True,
+                          capture_output=True)  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    assert (base / "cpig_jax" / "run.py").is_file() and (base / "experiments" / "bench.py").is_file()
+    assert not (base / "tests").exists()
+    again = subprocess.run([*run, "--make-baseline", "HEAD", "--baseline", str(base)], cwd=REPO, text=True,
+                           capture_output=True)  # fmt: skip
+    assert again.returncode == 1 and "is not empty" in again.stderr
+    out = tmp_path / "out"
+    argv = [*run, "smoke", "--jobs", "run", "--baseline", str(base), "--rounds", "2", "--out", str(out)]
+    argv += ["--wheels", str(tmp_path / "none")]
+    done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    rows = [line.split(" | ")[0] for line in done.stdout.strip().splitlines()[-4:]]
+    assert rows == ["| run.tree1", "| run.base1", "| run.base2", "| run.tree2"]
+    for name, where in [("run.tree1", REPO), ("run.base2", str(base.resolve()))]:
+        log = (out / "logs" / f"{name}.log").read_text()
+        assert f"hello from the device in {where}" in log, log
+        assert ("# code tree" in log) == (where != REPO)
+
+
+def test_a_baseline_is_refused_for_reproduction_jobs_and_for_a_tree_without_the_package(tmp_path):
+    preset = device_run.PRESETS["smoke"]
+    with pytest.raises(SystemExit, match="timing jobs only; this preset's cells run reproduction cells"):
+        device_run.with_baseline(preset, tmp_path, 2)
+    timing = device_run.only_jobs(preset, "run")
+    with pytest.raises(SystemExit, match="no cpig_jax/ there"):
+        device_run.with_baseline(timing, tmp_path, 2)
+    (tmp_path / "cpig_jax").mkdir()
+    with pytest.raises(SystemExit, match="--rounds=0: must be >= 1"):
+        device_run.with_baseline(timing, tmp_path, 0)
+    jobs = device_run.with_baseline(device_run.PRESETS["chunk"], tmp_path, 1).jobs
+    assert [j.name for j in jobs][:2] == ["train.tree1", "train.base1"]
+    assert "{out}/base1/train.md" in jobs[1].argv and jobs[1].tree == str(tmp_path.resolve())
