@@ -163,7 +163,8 @@ PRESETS: dict[str, Preset] = {
         "the real run's throughput (CPIG, sparse Navigation, 5 seeds, 100k steps), then bench.py time "
         "section 1 rows (Navigation, HalfCheetah 2x3; HATD3, CPIG, MAT, CMAVEN, CMAE; 1 and 5 seeds); one "
         "job after the other, so that neither timing shares the card; the run first, as the bench rows "
-        "alone can take more than the default budget",
+        "alone can take more than the default budget (3 methods' rows on both envs outlasted 480 s on an "
+        "H200, each HalfCheetah row compiling for minutes: pass --envs to split them over commands)",
         (
             Job(
                 "run",
