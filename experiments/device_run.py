@@ -407,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
         preset = isolated(preset, run_dir_of(args), seed_cells=False)
     if args.dry_run:
         for job in preset.jobs:
-            print(" ".join(job.argv))
+            print(" ".join(job.argv) + (f"  # in {job.tree}" if job.tree else ""))
         return 0
     args.out.mkdir(parents=True, exist_ok=True)
     env = install_wheels(args.wheels, args.site)
