@@ -35,12 +35,12 @@ waits up to S seconds for the run to finish, then copies its summary, its logs (
 A speed change is measured against the code before it on ONE warm machine, runs alternated: the same card
 type differs by several percent between machines, and a run's timings drift on one machine. On the
 development machine `--make-baseline COMMIT` writes that commit's `cpig_jax/`, `envs/` and `experiments/`
-into `--baseline` (default `.baseline/`, ignored by git; carry it to the device). `PRESET --baseline DIR
---rounds N` then runs each of the preset's jobs 2N times one after the other, from this tree and from DIR
-(its own working directory and first on PYTHONPATH) in the order tree, baseline, baseline, tree, ... (drift
-cancels in the means), named `<job>.tree<k>` / `<job>.base<k>`, each writing under `<out>/tree<k>/` or
-`<out>/base<k>/`.
-Only timing jobs take a baseline: a preset with reproduction jobs is refused.
+(its results left out) into `--baseline` (default `.baseline/`, ignored by git; carry it to the device).
+`PRESET --baseline DIR --rounds N` then runs each of the preset's jobs 2N times one after the other, from
+this tree and from DIR (its own working directory and first on PYTHONPATH) in the order tree, baseline,
+baseline, tree, ... (drift cancels in the means), named `<job>.tree<k>` / `<job>.base<k>`, each writing
+under `<out>/tree<k>/` or `<out>/base<k>/`. Only timing jobs take a baseline: a preset with reproduction
+jobs is refused.
 """
 
 from __future__ import annotations
@@ -280,7 +280,9 @@ def run_jobs(preset: Preset, env: dict, out: Path, budget_s: float) -> list[tupl
     deadline = time.monotonic() + budget_s
     procs, results = [], []
     for job in preset.jobs:
-        argv = [a.replace("{out}", str(out)) for a in job.argv]
+        argv = [
+            a.replace("{out}", str(out.resolve())) for a in job.argv
+        ]  # absolute: a baseline's cwd differs
         if job.budgeted:
             argv += ["--budget-s", str(int(budget_s))]
         log = logs / f"{job.name}.log"
@@ -467,13 +469,22 @@ def with_baseline(preset: Preset, tree: Path, rounds: int) -> Preset:
 
 
 def make_baseline(commit: str, tree: Path) -> int:
-    """`commit`'s cpig_jax/, envs/ and experiments/ written into `tree` (created; refused if it holds
-    files), for `--baseline`."""
+    """`commit`'s cpig_jax/, envs/ and experiments/ (without its results, about 2 MB in all) written into
+    `tree` (created; refused if it holds files), for `--baseline`."""
     if tree.exists() and any(tree.iterdir()):
         raise SystemExit(f"--make-baseline: {tree} is not empty; remove it or pass another --baseline")
     tree.mkdir(parents=True, exist_ok=True)
     archive = subprocess.run(
-        ["git", "archive", "--format=tar", commit, "cpig_jax", "envs", "experiments"],
+        [
+            "git",
+            "archive",
+            "--format=tar",
+            commit,
+            "cpig_jax",
+            "envs",
+            "experiments",
+            ":(exclude)experiments/results",
+        ],
         cwd=REPO,
         capture_output=True,
     )

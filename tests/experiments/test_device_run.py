@@ -175,7 +175,7 @@ def test_a_baseline_tree_alternates_with_this_one_and_runs_from_its_own_director
                           capture_output=True)  # fmt: skip
     assert made.returncode == 0, made.stderr
     assert (base / "cpig_jax" / "run.py").is_file() and (base / "experiments" / "bench.py").is_file()
-    assert not (base / "tests").exists()
+    assert not (base / "tests").exists() and not (base / "experiments" / "results").exists()
     again = subprocess.run([*run, "--make-baseline", "HEAD", "--baseline", str(base)], cwd=REPO, text=True,
                            capture_output=True)  # fmt: skip
     assert again.returncode == 1 and "is not empty" in again.stderr
