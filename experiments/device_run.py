@@ -279,10 +279,9 @@ def run_jobs(preset: Preset, env: dict, out: Path, budget_s: float) -> list[tupl
     logs.mkdir(parents=True, exist_ok=True)
     deadline = time.monotonic() + budget_s
     procs, results = [], []
+    root = str(out.resolve())  # absolute: a baseline job runs in another directory
     for job in preset.jobs:
-        argv = [
-            a.replace("{out}", str(out.resolve())) for a in job.argv
-        ]  # absolute: a baseline's cwd differs
+        argv = [a.replace("{out}", root) for a in job.argv]
         if job.budgeted:
             argv += ["--budget-s", str(int(budget_s))]
         log = logs / f"{job.name}.log"

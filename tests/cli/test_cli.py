@@ -257,16 +257,20 @@ def test_checkpoint_of_another_run_is_refused(reference, tmp_path, capsys, key, 
     assert snapshot(out) == before
 
 
-def test_a_bad_value_exits_2_with_one_line_from_the_process(tmp_path, cache_dir):
-    """The real process: exit status 2, one line on stderr, no traceback, nothing written (the other bad
-    values below go through the same `main` in this process)."""
-    rc, _, err = run_cli(["--env", "nope", "--out", tmp_path / "never"], cache_dir, timeout=120)
+def assert_refused_in_one_line(rc, err, words, never):
+    """Exit status 2, one line on stderr naming every word, no traceback, nothing written at `never`."""
     assert rc == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in err, err
-    for word in ["env", "nope", "navigation"]:
+    for word in words:
         assert word in lines[0], (word, lines[0])
-    assert not (tmp_path / "never").exists()
+    assert not never.exists()
+
+
+def test_a_bad_value_exits_2_with_one_line_from_the_process(tmp_path, cache_dir):
+    """The real process (the other bad values below go through the same `main` in this process)."""
+    rc, _, err = run_cli(["--env", "nope", "--out", tmp_path / "never"], cache_dir, timeout=120)
+    assert_refused_in_one_line(rc, err, ["env", "nope", "navigation"], tmp_path / "never")
 
 
 @pytest.mark.parametrize(
@@ -290,12 +294,7 @@ def test_a_bad_value_exits_2_with_one_line_from_the_process(tmp_path, cache_dir)
 )
 def test_bad_values_exit_2_with_one_line(tmp_path, capsys, args, words):
     rc, _, err = run_main([*args, "--out", tmp_path / "never"] if "--env" in args else args, capsys)
-    assert rc == 2
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    for word in words:
-        assert word in lines[0], (word, lines[0])
-    assert not (tmp_path / "never").exists()
+    assert_refused_in_one_line(rc, err, words, tmp_path / "never")
 
 
 def test_out_dir_in_use_and_resume_with_other_flags_are_refused(tmp_path, capsys):
