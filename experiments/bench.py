@@ -1503,8 +1503,10 @@ class CensusSetup:
     state: Any
 
 
-def census_setup(env_name: str, algo_name: str, n_seeds: int) -> CensusSetup:
+def census_setup(env_name: str, algo_name: str, n_seeds: int, overrides: dict | None = None) -> CensusSetup:
     config = paper_config(env_name, "sparse", algo=algo_name)
+    if overrides:  # e.g. {"update_unroll": 10}; keys the algorithm lacks are left out, as in census-update
+        config = validate(config.replace(**run_spec.own_keys(algo_name, overrides)))
     env = envs.make(config.env, config.reward, **config.env_kwargs)
     trainer = make_trainer(config, env)
     keys = jax.random.split(jax.random.key(0), n_seeds)
@@ -1580,14 +1582,16 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     (stepping every env with auto-reset, histories and running returns, `Acting.step`); `buffer write`
     (storing the iteration's transitions, `ReplayBuffer.add`, returns-to-go included); `sample` (the
     `updates_per_step` batches drawn up front, `ReplayBuffer.sample`, vmapped); `update` (ONE gradient
-    update, `algo.update`; an iteration runs `updates_per_step` of them in a scan); `iteration` (the whole
+    update, `algo.update`; an iteration runs `updates_per_step` of them in a scan, `update_unroll` per trip,
+    `--set update_unroll=10` for all ten in one straight-line program); `iteration` (the whole
     iteration as the chunk's scan body runs it); `evaluate` (the evaluation at the end of each chunk, per
     chunk, not per iteration).
 
     Counts come from `count_ops` (`fusion(` call sites, dots, custom calls, loops, gathers; the
-    census-update subcommand's), which counts a loop body once: the iteration's program holds ONE copy of
-    the update (the body of its scan over `updates_per_step` updates). So `outside update` = iteration -
-    update is what an iteration launches besides its updates (parts fused across their boundaries by XLA,
+    census-update subcommand's), which counts a loop body once: the iteration's program holds
+    `update_unroll` copies of the update (by default one: the body of its scan over `updates_per_step`
+    updates). So `outside update` = iteration - update_unroll x update is what an iteration launches besides
+    its updates (parts fused across their boundaries by XLA, across the unrolled updates too,
     so not the sum of the parts), and `per iteration` = outside update + updates_per_step x update is the
     kernel count one iteration launches. Each compiled part also gets its `critical_path` (the longest
     chain of dependent launches; the iteration's covers its scan of updates; the derived rows have none).
@@ -1612,11 +1616,13 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     for env_name in args.envs:
         for algo_name in args.algos:
             with threefry_lowering(args.threefry_lowering):
-                setup = census_setup(env_name, algo_name, args.seeds)
+                setup = census_setup(env_name, algo_name, args.seeds, parse_set(args.set))
                 (counts, n), program = chunk_census(setup), chunk_loops(setup)
-            update = counts["update"]
-            # counts add up; a critical path does not (the iteration's own covers its updates' scan)
-            outside = {k: counts["iteration"][k] - update[k] for k in update if k != "critical path"}
+            update, unroll = counts["update"], setup.config.update_unroll
+            # counts add up; a critical path does not (the iteration's own covers its updates' scan). The
+            # iteration's program holds `update_unroll` copies of the update (its loop's body), and runs
+            # n / update_unroll trips of them
+            outside = {k: counts["iteration"][k] - unroll * update[k] for k in update if k != "critical path"}
             per_iteration = {k: outside[k] + n * update[k] for k in outside}
             derived = [("outside update", outside), (f"per iteration ({n} updates)", per_iteration)]
             for part, c in [*counts.items(), *derived]:
@@ -1728,14 +1734,14 @@ def build_parser() -> argparse.ArgumentParser:
             help="lower jax.random's threefry as the GPU does (unrolled, default) or as JAX's CPU backend "
             "does (a rolled loop per draw)",
         )
+        p.add_argument(
+            "--set",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help="config overrides, each given to the algorithms that have the key",
+        )
         if name == "census-update":
-            p.add_argument(
-                "--set",
-                action="append",
-                default=[],
-                metavar="KEY=VALUE",
-                help="config overrides, each given to the algorithms that have the key",
-            )
             p.add_argument(
                 "--flops",
                 action="store_true",

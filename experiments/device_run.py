@@ -115,10 +115,10 @@ def xla_variant_jobs(prefix: str, *argv: str) -> tuple[Job, ...]:
     )  # fmt: skip
 
 
-def train_set_jobs(key: str, values: tuple[str, ...]) -> tuple[Job, ...]:
+def train_set_jobs(key: str, values: tuple[str, ...], seeds: str = "1,5") -> tuple[Job, ...]:
     """One job per value, named `train-<value>`: the real loop's iteration (bench.py train: CPIG on dense
-    Navigation, 100 iterations of 10 envs x 10 updates, 1 and 5 seeds) with `--set <key>=<value>`."""
-    argv = (PY, "experiments/bench.py", "train", "--env", "navigation", "--algos", "cpig", "--seeds", "1,5",
+    Navigation, 100 iterations of 10 envs x 10 updates, `seeds` vmapped) with `--set <key>=<value>`."""
+    argv = (PY, "experiments/bench.py", "train", "--env", "navigation", "--algos", "cpig", "--seeds", seeds,
             "--n-envs", "10", "--updates-per-step", "10", "--iters", "100", "--repeats", "3")  # fmt: skip
     return tuple(
         Job(f"train-{value}", (*argv, "--set", f"{key}={value}", "--out", f"{{out}}/train-{value}.md"))
@@ -259,6 +259,23 @@ PRESETS: dict[str, Preset] = {
         "(the codes from the encoder before it; the intention step then runs beside the actor and critic "
         "steps under the concurrent graph schedule)",
         train_set_jobs("intention_codes", ("updated", "previous")),
+        sequential=True,
+    ),
+    "update-unroll": Preset(
+        "the update loop's unroll against the real loop's iteration (bench.py train: CPIG on dense "
+        "Navigation, 100 iterations of 10 envs x 10 updates, 5 seeds), one job after the other: "
+        "update_unroll 1 (the default: one update per trip of the loop), 2 and 10 (the ten updates one "
+        "straight-line program, one CUDA graph whose concurrent schedule may overlap one update's steps "
+        "with the next one's); then the real run's throughput with all ten unrolled (CPIG, sparse "
+        "Navigation, 5 seeds, 100k steps; the `speed` preset's run job is the same at the default)",
+        train_set_jobs("update_unroll", ("1", "2", "10"), seeds="5")
+        + (
+            Job(
+                "run-10",
+                (PY, "-m", "cpig_jax.run", "--env", "navigation", "--reward", "sparse", "--seeds", "5",
+                 "--steps", "100000", "--set", "update_unroll=10", "--out", "{scratch}/navigation"),
+            ),
+        ),
         sequential=True,
     ),
     "mjx-flags": Preset(

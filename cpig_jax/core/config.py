@@ -228,6 +228,7 @@ def validate(config: Config) -> Config:
         "total_steps",
         "n_envs",
         "updates_per_step",
+        "update_unroll",
         "eval_every",
         "eval_episodes",
         "buffer_size",
@@ -243,6 +244,12 @@ def validate(config: Config) -> Config:
         or config.warmup_steps < 0
     ):
         raise ConfigError(f"warmup_steps={config.warmup_steps!r}: must be an integer >= 0")
+    if config.updates_per_step % config.update_unroll:
+        divisors = [d for d in range(1, config.updates_per_step + 1) if config.updates_per_step % d == 0]
+        raise ConfigError(
+            f"update_unroll={config.update_unroll}: must divide updates_per_step={config.updates_per_step} "
+            f"(allowed: {', '.join(map(str, divisors))})"
+        )
     if config.eval_every % config.n_envs:
         raise ConfigError(
             f"eval_every={config.eval_every}: must be a multiple of n_envs={config.n_envs} "

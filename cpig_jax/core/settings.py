@@ -109,6 +109,10 @@ class SharedFields:
     updates_per_step: int = (
         10  # gradient updates per iteration (n_envs keeps Algorithm 1's 1 update per env step)
     )
+    # updates of an iteration run per trip of its update loop (lax.scan's `unroll`): the same updates, one
+    # straight-line program of this many (a speed choice, docs/running.md: on a GPU one CUDA graph, whose
+    # concurrent schedule can overlap one update's steps with the next one's where they are independent)
+    update_unroll: int = 1
     warmup_steps: int = (
         10_000  # random actions, no updates, until this many env steps (rounded up to a chunk)
     )

@@ -255,7 +255,10 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
             batch, update_key = xs
             return algo.update(learner, batch, update_key, hp)
 
-        learner, metrics = jax.lax.scan(one_update, learner, (batches, update_keys))
+        # `update_unroll` updates per trip of the loop (it divides updates_per_step): the same updates
+        learner, metrics = jax.lax.scan(
+            one_update, learner, (batches, update_keys), unroll=config.update_unroll
+        )
         return learner, {**no_metrics(), **jax.tree.map(jnp.mean, metrics)}
 
     def no_metrics() -> dict:

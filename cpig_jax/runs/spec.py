@@ -51,8 +51,9 @@ FLAG_FIELDS = {
     "eval_episodes": "eval_episodes",
 }
 # Fields a checkpoint's identity leaves out: --steps may extend a run on resume; the matmul precision moves
-# the rounding only (as another device does), and checkpoints written before it existed still resume.
-HASH_EXEMPT = ("total_steps", "matmul_precision")
+# the rounding only (as another device does), and checkpoints written before it existed still resume; the
+# update loop's unroll runs the same updates.
+HASH_EXEMPT = ("total_steps", "matmul_precision", "update_unroll")
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")
 

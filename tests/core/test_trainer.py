@@ -101,6 +101,31 @@ def test_warmup_chunk_does_not_update_and_learning_chunk_does(trainer):
     assert 0.0 <= float(m2["reference_fraction"][0]) <= 1.0
 
 
+def test_an_unrolled_update_loop_runs_the_same_updates(trainer):
+    """`update_unroll` puts several updates in one trip of the iteration's update loop (here both of
+    updates_per_step=2: the loop is gone, bench.py census-chunk counts what that does to the compiled
+    chunk); the updates, their batches and keys are the same, so the learner and metrics agree with the
+    rolled loop's to float32 rounding (XLA may fuse the unrolled program differently)."""
+    unrolled = make_trainer(Config(**{**TINY, "update_unroll": 2}), ToyEnv(episode_length=5))
+    hp = make_hparams(trainer.config)
+    rolled_state, rolled_metrics = run_chunks(trainer, [4], [hp])
+    state, metrics = run_chunks(unrolled, [4], [hp])
+    assert float(metrics[-1]["critic_loss"][0]) > 0.0  # the learning chunk updated
+    assert_trees_close(state.learner, rolled_state.learner, rtol=1e-5, atol=1e-6)
+    assert_trees_close(metrics[-1], rolled_metrics[-1], rtol=1e-4, atol=1e-5)
+
+
+def test_update_unroll_must_divide_the_updates_of_an_iteration():
+    from cpig_jax.core.config import ConfigError, validate
+
+    assert validate(Config(updates_per_step=10, update_unroll=5)).update_unroll == 5
+    allowed = r"\(allowed: 1, 2, 5, 10\)"
+    with pytest.raises(ConfigError, match=rf"^update_unroll=3: must divide updates_per_step=10 {allowed}$"):
+        validate(Config(updates_per_step=10, update_unroll=3))
+    with pytest.raises(ConfigError, match=r"^update_unroll=0: must be an integer >= 1$"):
+        validate(Config(update_unroll=0))
+
+
 def test_push_history_restarts_on_new_episode():
     hist = jnp.arange(12.0).reshape(1, 1, 3, 4)  # [n_envs, n_agents, h, obs_dim]
     obs = jnp.full((1, 1, 4), -1.0)

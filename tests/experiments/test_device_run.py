@@ -168,6 +168,18 @@ def test_the_precision_preset_times_every_matmul_precision_one_after_the_other()
         assert f"matmul_precision={precision}" in job.argv and f"{{out}}/train-{precision}.md" in job.argv
 
 
+def test_the_update_unroll_preset_times_each_unroll_at_five_seeds_then_the_real_run_unrolled():
+    preset = device_run.PRESETS["update-unroll"]
+    assert preset.sequential
+    assert [j.name for j in preset.jobs] == ["train-1", "train-2", "train-10", "run-10"]
+    for job, unroll in zip(preset.jobs[:3], ("1", "2", "10"), strict=True):
+        argv = " ".join(job.argv)
+        assert f"--set update_unroll={unroll}" in argv and "--seeds 5 " in argv
+        assert "--updates-per-step 10" in argv
+    run = " ".join(preset.jobs[3].argv)
+    assert "-m cpig_jax.run --env navigation --reward sparse --seeds 5" in run and "update_unroll=10" in run
+
+
 def test_a_baseline_tree_alternates_with_this_one_and_runs_from_its_own_directory(tmp_path):
     base = tmp_path / "base"
     run = [sys.executable, "experiments/device_run.py"]
