@@ -408,9 +408,9 @@ def merge_part(part: Cell, scale: Scale) -> None:
             )
         except ConfigError as error:  # a key this version does not know: the cell or part is another's
             raise SystemExit(f"{src}: cannot merge into {whole}: {error}") from None
-        differ = sorted(
-            k for k in {*mine, *theirs} if k not in ("seed", "n_seeds") and mine.get(k) != theirs.get(k)
-        )
+        # the seeds differ by design; the update loop's unroll runs the same updates (a speed setting)
+        same_run = ("seed", "n_seeds", "update_unroll")
+        differ = sorted(k for k in {*mine, *theirs} if k not in same_run and mine.get(k) != theirs.get(k))
         if part_config.get("sweep") != whole_config.get("sweep"):
             differ.append("the sweep grid")
         old_header, old_rows = outputs.read_rows(whole / "metrics.csv")

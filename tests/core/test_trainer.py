@@ -126,6 +126,16 @@ def test_update_unroll_must_divide_the_updates_of_an_iteration():
         validate(Config(update_unroll=0))
 
 
+def test_a_checkpoint_is_the_same_run_at_any_unroll():
+    """update_unroll runs the same updates, so it is left out of a checkpoint's identity: a run resumes at
+    another unroll, and checkpoints written before the setting existed still resume."""
+    from cpig_jax.core.config import validate
+    from cpig_jax.runs.spec import RunSpec, identity_of
+
+    rolled, unrolled = (identity_of(RunSpec(validate(Config(update_unroll=u)), ())) for u in (1, 10))
+    assert rolled == unrolled and "update_unroll" not in rolled["config"]
+
+
 def test_push_history_restarts_on_new_episode():
     hist = jnp.arange(12.0).reshape(1, 1, 3, 4)  # [n_envs, n_agents, h, obs_dim]
     obs = jnp.full((1, 1, 4), -1.0)

@@ -416,6 +416,14 @@ def test_a_seed_part_with_other_settings_is_not_merged(tmp_path):
     assert [r["seed"] for r in rr.read_cell(whole)] == [0]
 
 
+def test_a_seed_part_at_another_update_unroll_merges(tmp_path):
+    # the update loop's unroll runs the same updates (a speed setting): a part made at another joins the cell
+    whole, merge = one_seed_parts(tmp_path, [{}, {"update_unroll": 10, "updates_per_step": 10}])
+    merge(0)
+    merge(1)
+    assert sorted(r["seed"] for r in rr.read_cell(whole)) == [0, 1]
+
+
 @pytest.mark.parametrize(
     "extra, merges", [({"matmul_precision": "default"}, True), ({"matmul_precision": "bfloat16"}, False),
                       ({"no_such_key": 1}, False)]
