@@ -278,6 +278,21 @@ PRESETS: dict[str, Preset] = {
         ),
         sequential=True,
     ),
+    "repeat": Preset(
+        "whether the card repeats a run's numbers: the same short run twice (CPIG, sparse Navigation, 2 "
+        "seeds, 12,000 steps: 2,000 learning steps after the warm-up), then experiments/compare_runs.py on "
+        "the two metrics.csv (every metric bit for bit); under the package's defaults (the concurrent "
+        "graph schedule) and under XLA's serial schedule, one job after the other",
+        tuple(
+            Job(f"repeat-{name}", ("bash", "-c", " && ".join((*(
+                f"{PY} -m cpig_jax.run --env navigation --reward sparse --seeds 2 --steps 12000 "
+                f"--out {{scratch}}/{run}" for run in "ab"),
+                f"{PY} experiments/compare_runs.py {{scratch}}/a {{scratch}}/b"))),
+                env=(("XLA_FLAGS", flags),) if flags is not None else ())
+            for name, flags in (("default", None), ("lhs", XLA_VARIANTS["lhs"]))
+        ),
+        sequential=True,
+    ),
     "mjx-flags": Preset(
         "XLA GPU options against the MJX env step (bench.py envs-mjx: HalfCheetah 2x3, 1 and 10 envs; MJX's "
         "constraint solver is a data-dependent while loop, whose predicate the GPU reads back every "

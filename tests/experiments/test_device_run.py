@@ -180,6 +180,17 @@ def test_the_update_unroll_preset_times_each_unroll_at_five_seeds_then_the_real_
     assert "-m cpig_jax.run --env navigation --reward sparse --seeds 5" in run and "update_unroll=10" in run
 
 
+def test_the_repeat_preset_runs_one_command_twice_then_compares_them_under_each_schedule():
+    preset = device_run.PRESETS["repeat"]
+    assert preset.sequential and [j.name for j in preset.jobs] == ["repeat-default", "repeat-lhs"]
+    assert preset.jobs[0].env == () and preset.jobs[1].env == (("XLA_FLAGS", device_run.XLA_VARIANTS["lhs"]),)
+    for job in preset.jobs:
+        assert job.argv[:2] == ("bash", "-c")
+        first, second, compare = job.argv[2].split(" && ")
+        assert first.replace("{scratch}/a", "{scratch}/b") == second and "-m cpig_jax.run" in first
+        assert compare.endswith("experiments/compare_runs.py {scratch}/a {scratch}/b")
+
+
 def test_a_baseline_tree_alternates_with_this_one_and_runs_from_its_own_directory(tmp_path):
     base = tmp_path / "base"
     run = [sys.executable, "experiments/device_run.py"]
