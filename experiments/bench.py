@@ -47,7 +47,7 @@ import envs  # noqa: E402
 from cpig_jax.algos import make_algorithm, registry  # noqa: E402
 from cpig_jax.algos.base import run_vmap  # noqa: E402
 from cpig_jax.core.config import Config, make_hparams, paper_config, validate  # noqa: E402
-from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams  # noqa: E402
+from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams, update_unroll  # noqa: E402
 from cpig_jax.runs import spec as run_spec  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------------------
@@ -1505,8 +1505,10 @@ class CensusSetup:
 
 def census_setup(env_name: str, algo_name: str, n_seeds: int, overrides: dict | None = None) -> CensusSetup:
     config = paper_config(env_name, "sparse", algo=algo_name)
-    if overrides:  # e.g. {"update_unroll": 10}; keys the algorithm lacks are left out, as in census-update
+    if overrides:  # e.g. {"update_unroll": 1}; keys the algorithm lacks are left out, as in census-update
         config = validate(config.replace(**run_spec.own_keys(algo_name, overrides)))
+    # the update loop as the GPU runs it (like threefry's lowering): the default unrolls it there
+    config = config.replace(update_unroll=update_unroll(config, "gpu"))
     env = envs.make(config.env, config.reward, **config.env_kwargs)
     trainer = make_trainer(config, env)
     keys = jax.random.split(jax.random.key(0), n_seeds)
@@ -1582,23 +1584,22 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     (stepping every env with auto-reset, histories and running returns, `Acting.step`); `buffer write`
     (storing the iteration's transitions, `ReplayBuffer.add`, returns-to-go included); `sample` (the
     `updates_per_step` batches drawn up front, `ReplayBuffer.sample`, vmapped); `update` (ONE gradient
-    update, `algo.update`; an iteration runs `updates_per_step` of them in a scan, `update_unroll` per trip,
-    `--set update_unroll=10` for all ten in one straight-line program); `iteration` (the whole
-    iteration as the chunk's scan body runs it); `evaluate` (the evaluation at the end of each chunk, per
-    chunk, not per iteration).
+    update, `algo.update`; an iteration runs `updates_per_step` of them in a scan, `update_unroll` per trip:
+    as on a GPU, whose default puts all of them in one straight-line program; `--set update_unroll=1` for
+    the rolled loop); `iteration` (the whole iteration as the chunk's scan body runs it); `evaluate` (the
+    evaluation at the end of each chunk, per chunk, not per iteration).
 
-    Counts come from `count_ops` (`fusion(` call sites, dots, custom calls, loops, gathers; the
-    census-update subcommand's), which counts a loop body once: the iteration's program holds
-    `update_unroll` copies of the update (by default one: the body of its scan over `updates_per_step`
-    updates). So `outside update` = iteration - update_unroll x update is what an iteration launches besides
-    its updates (parts fused across their boundaries by XLA, across the unrolled updates too,
-    so not the sum of the parts), and `per iteration` = outside update + updates_per_step x update is the
-    kernel count one iteration launches. Each compiled part also gets its `critical_path` (the longest
-    chain of dependent launches; the iteration's covers its scan of updates; the derived rows have none).
-    A second table reads the learning chunk as training compiles it
-    (`chunk_loops`, `loop_census`): per loop, what its body launches per trip, unfused copies and transposes
-    included. Each env's paper config for the algorithm, as `python -m cpig_jax.run --env ENV --algo ALGO`
-    gives it (sparse reward)."""
+    Counts come from `count_ops` (`fusion(` call sites, dots, custom calls, loops, gathers; the census-update
+    subcommand's), which counts a loop body once: the iteration's program holds `update_unroll` copies of the
+    update (one where the loop is rolled: the body of its scan over `updates_per_step` updates). So `outside
+    update` = iteration - update_unroll x update is what an iteration launches besides its updates (parts
+    fused across their boundaries by XLA, across the unrolled updates too, so not the sum of the parts), and
+    `per iteration` = outside update + updates_per_step x update is the kernel count one iteration launches.
+    Each compiled part also gets its `critical_path` (the longest chain of dependent launches; the iteration's
+    covers its scan of updates; the derived rows have none). A second table reads the learning chunk as
+    training compiles it (`chunk_loops`, `loop_census`): per loop, what its body launches per trip, unfused
+    copies and transposes included. Each env's paper config for the algorithm, as `python -m cpig_jax.run
+    --env ENV --algo ALGO` gives it (sparse reward)."""
     off_policy_only("census-chunk", args.algos)
     rows = []
     lines = [

@@ -264,10 +264,10 @@ PRESETS: dict[str, Preset] = {
     "update-unroll": Preset(
         "the update loop's unroll against the real loop's iteration (bench.py train: CPIG on dense "
         "Navigation, 100 iterations of 10 envs x 10 updates, 5 seeds), one job after the other: "
-        "update_unroll 1 (the default: one update per trip of the loop), 2 and 10 (the ten updates one "
+        "update_unroll 1 (the rolled loop: one update per trip), 2 and 10 (the ten updates one "
         "straight-line program, one CUDA graph whose concurrent schedule may overlap one update's steps "
-        "with the next one's); then the real run's throughput with all ten unrolled (CPIG, sparse "
-        "Navigation, 5 seeds, 100k steps; the `speed` preset's run job is the same at the default)",
+        "with the next one's: the default on a GPU); then the real run's throughput with all ten unrolled "
+        "(CPIG, sparse Navigation, 5 seeds, 100k steps)",
         train_set_jobs("update_unroll", ("1", "2", "10"), seeds="5")
         + (
             Job(

@@ -228,7 +228,6 @@ def validate(config: Config) -> Config:
         "total_steps",
         "n_envs",
         "updates_per_step",
-        "update_unroll",
         "eval_every",
         "eval_episodes",
         "buffer_size",
@@ -244,11 +243,14 @@ def validate(config: Config) -> Config:
         or config.warmup_steps < 0
     ):
         raise ConfigError(f"warmup_steps={config.warmup_steps!r}: must be an integer >= 0")
-    if config.updates_per_step % config.update_unroll:
+    unroll = config.update_unroll
+    if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 0:
+        raise ConfigError(f"update_unroll={unroll!r}: must be an integer >= 0 (0: all updates on a GPU)")
+    if unroll and config.updates_per_step % unroll:
         divisors = [d for d in range(1, config.updates_per_step + 1) if config.updates_per_step % d == 0]
         raise ConfigError(
-            f"update_unroll={config.update_unroll}: must divide updates_per_step={config.updates_per_step} "
-            f"(allowed: {', '.join(map(str, divisors))})"
+            f"update_unroll={unroll}: must divide updates_per_step={config.updates_per_step} "
+            f"(allowed: 0, {', '.join(map(str, divisors))}; 0: all of them on a GPU, 1 elsewhere)"
         )
     if config.eval_every % config.n_envs:
         raise ConfigError(

@@ -111,8 +111,9 @@ class SharedFields:
     )
     # updates of an iteration run per trip of its update loop (lax.scan's `unroll`): the same updates, one
     # straight-line program of this many (a speed choice, docs/running.md: on a GPU one CUDA graph, whose
-    # concurrent schedule can overlap one update's steps with the next one's where they are independent)
-    update_unroll: int = 1
+    # concurrent schedule can overlap one update's steps with the next one's where they are independent);
+    # 0: all of them on a GPU, 1 elsewhere (`cpig_jax.core.trainer.update_unroll`)
+    update_unroll: int = 0
     warmup_steps: int = (
         10_000  # random actions, no updates, until this many env steps (rounded up to a chunk)
     )

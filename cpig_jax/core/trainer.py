@@ -156,13 +156,24 @@ def learn_is_static(config: Config) -> bool:
     return config.on_policy
 
 
+def update_unroll(config: Config, backend: str | None = None) -> int:
+    """Updates per trip of an iteration's update loop on `backend` (default: JAX's): `config.update_unroll`,
+    or where that is 0 (the default) all `updates_per_step` of them on a GPU, where the iteration's updates
+    become one CUDA graph whose concurrent schedule overlaps them where they are independent (5 seeds of
+    CPIG on Navigation: 7.14 -> 6.07 ms per iteration on an H100, BENCHMARKS.md), and 1 elsewhere (XLA:CPU
+    runs one kernel at a time, and would compile the update that many times over)."""
+    if config.update_unroll:
+        return config.update_unroll
+    return config.updates_per_step if (backend or jax.default_backend()) == "gpu" else 1
+
+
 def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
     """The training program of one run (`Trainer`: init, train_chunk, evaluate, batched jitted versions).
 
     Long because it is a factory: short closures over the algorithm, the buffer and the static loop sizes
     (warm-up, off- vs on-policy iteration, evaluation), none long itself, bound once per program."""
     algo = make_algorithm(config, env)
-    on_policy = config.on_policy
+    on_policy, unroll = config.on_policy, update_unroll(config)
     n_envs, h = config.n_envs, config.history_len
     acting = make_acting(algo, env, h)
     buffer = None
@@ -255,10 +266,8 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
             batch, update_key = xs
             return algo.update(learner, batch, update_key, hp)
 
-        # `update_unroll` updates per trip of the loop (it divides updates_per_step): the same updates
-        learner, metrics = jax.lax.scan(
-            one_update, learner, (batches, update_keys), unroll=config.update_unroll
-        )
+        # `unroll` updates per trip of the loop (it divides updates_per_step): the same updates
+        learner, metrics = jax.lax.scan(one_update, learner, (batches, update_keys), unroll=unroll)
         return learner, {**no_metrics(), **jax.tree.map(jnp.mean, metrics)}
 
     def no_metrics() -> dict:

@@ -115,15 +115,20 @@ def test_an_unrolled_update_loop_runs_the_same_updates(trainer):
     assert_trees_close(metrics[-1], rolled_metrics[-1], rtol=1e-4, atol=1e-5)
 
 
-def test_update_unroll_must_divide_the_updates_of_an_iteration():
+def test_update_unroll_must_divide_the_updates_of_an_iteration_and_its_default_unrolls_them_on_a_gpu():
     from cpig_jax.core.config import ConfigError, validate
+    from cpig_jax.core.trainer import update_unroll
 
     assert validate(Config(updates_per_step=10, update_unroll=5)).update_unroll == 5
-    allowed = r"\(allowed: 1, 2, 5, 10\)"
+    allowed = r"\(allowed: 0, 1, 2, 5, 10; 0: all of them on a GPU, 1 elsewhere\)"
     with pytest.raises(ConfigError, match=rf"^update_unroll=3: must divide updates_per_step=10 {allowed}$"):
         validate(Config(updates_per_step=10, update_unroll=3))
-    with pytest.raises(ConfigError, match=r"^update_unroll=0: must be an integer >= 1$"):
-        validate(Config(update_unroll=0))
+    with pytest.raises(ConfigError, match=r"^update_unroll=-1: must be an integer >= 0 \(0: all updates on"):
+        validate(Config(update_unroll=-1))
+    default = Config(updates_per_step=10)
+    assert default.update_unroll == 0 and jax.default_backend() == "cpu"
+    assert update_unroll(default) == 1 and update_unroll(default, "gpu") == 10  # all ten: one CUDA graph
+    assert update_unroll(Config(updates_per_step=10, update_unroll=2), "gpu") == 2  # a given one is kept
 
 
 def test_a_checkpoint_is_the_same_run_at_any_unroll():
@@ -132,8 +137,10 @@ def test_a_checkpoint_is_the_same_run_at_any_unroll():
     from cpig_jax.core.config import validate
     from cpig_jax.runs.spec import RunSpec, identity_of
 
-    rolled, unrolled = (identity_of(RunSpec(validate(Config(update_unroll=u)), ())) for u in (1, 10))
-    assert rolled == unrolled and "update_unroll" not in rolled["config"]
+    rolled, default, unrolled = (
+        identity_of(RunSpec(validate(Config(update_unroll=u)), ())) for u in (1, 0, 10)
+    )
+    assert rolled == default == unrolled and "update_unroll" not in rolled["config"]
 
 
 def test_push_history_restarts_on_new_episode():
