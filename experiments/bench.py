@@ -46,7 +46,7 @@ if __package__ in (None, ""):  # run as a file: import this checkout's `envs`, `
 import envs  # noqa: E402
 from cpig_jax.algos import make_algorithm, registry  # noqa: E402
 from cpig_jax.algos.base import run_vmap  # noqa: E402
-from cpig_jax.core.config import Config, make_hparams, paper_config, validate  # noqa: E402
+from cpig_jax.core.config import Config, ConfigError, make_hparams, paper_config, validate  # noqa: E402
 from cpig_jax.core.trainer import make_trainer, seed_keys, stack_hparams, update_unroll  # noqa: E402
 from cpig_jax.runs import spec as run_spec  # noqa: E402
 
@@ -1767,7 +1767,10 @@ def main(argv: list[str] | None = None):
         args.envs, args.algos = csv(args.envs), csv(args.algos)
     if args.check is not None:  # usage errors before anything is compiled, naming the subcommand
         args.check(args.parser, args)
-    return args.run(args)
+    try:
+        return args.run(args)
+    except ConfigError as error:  # a --set value out of range: one line naming it and what is allowed
+        args.parser.error(str(error))
 
 
 if __name__ == "__main__":

@@ -87,6 +87,18 @@ def test_update_census_overrides_reach_the_algorithms_that_have_the_key():
         parse_set(["critic_layer_nrm=true"])
 
 
+def test_a_set_value_out_of_range_is_one_usage_error_naming_it(capsys):
+    from experiments import bench
+
+    with pytest.raises(SystemExit) as exit_:
+        bench.main(["train", "--smoke", "--env", "navigation", "--algos", "cpig", "--seeds", "1",
+                    "--updates-per-step", "2", "--set", "update_unroll=3"])  # fmt: skip
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "bench.py train: error: update_unroll=3: must divide updates_per_step=2 (allowed: 0, 1, 2" in err
+    assert "Traceback" not in err
+
+
 def test_every_subcommand_has_help():
     sys.path.insert(0, REPO)
     from experiments import bench
