@@ -189,11 +189,12 @@ def check_hparam(config: Config, name: str, value: Any) -> None:
         raise ConfigError(f"{name}={value!r}: {problem}")
 
 
-def _positive_int(config: Config, *names: str) -> None:
+def _int_at_least(config: Config, low: int, *names: str, note: str = "") -> None:
+    """Each named field an integer (not a bool) >= `low`; ConfigError naming the first that is not."""
     for name in names:
         value = getattr(config, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ConfigError(f"{name}={value!r}: must be an integer >= 1")
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ConfigError(f"{name}={value!r}: must be an integer >= {low}{note}")
 
 
 def validate_settings(config: Config) -> None:
@@ -222,8 +223,9 @@ def validate(config: Config) -> Config:
     if config.reward not in envs.REWARD_TYPES:
         raise ConfigError(f"reward={config.reward!r}: allowed: {', '.join(envs.REWARD_TYPES)}")
     spec = config.spec  # ConfigError naming the registered algorithms when unknown
-    _positive_int(
+    _int_at_least(
         config,
+        1,
         "n_seeds",
         "total_steps",
         "n_envs",
@@ -235,17 +237,9 @@ def validate(config: Config) -> Config:
         "history_len",
         "n_step",
     )
-    if isinstance(config.seed, bool) or not isinstance(config.seed, int) or config.seed < 0:
-        raise ConfigError(f"seed={config.seed!r}: must be an integer >= 0")
-    if (
-        isinstance(config.warmup_steps, bool)
-        or not isinstance(config.warmup_steps, int)
-        or config.warmup_steps < 0
-    ):
-        raise ConfigError(f"warmup_steps={config.warmup_steps!r}: must be an integer >= 0")
+    _int_at_least(config, 0, "seed", "warmup_steps")
+    _int_at_least(config, 0, "update_unroll", note=" (0: all updates on a GPU)")
     unroll = config.update_unroll
-    if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 0:
-        raise ConfigError(f"update_unroll={unroll!r}: must be an integer >= 0 (0: all updates on a GPU)")
     if unroll and config.updates_per_step % unroll:
         divisors = [d for d in range(1, config.updates_per_step + 1) if config.updates_per_step % d == 0]
         raise ConfigError(
