@@ -105,13 +105,15 @@ XLA_VARIANTS: dict[str, str | None] = {
 }
 
 
-def xla_variant_jobs(prefix: str, *argv: str) -> tuple[Job, ...]:
-    """One job per XLA_VARIANTS setting, named `<prefix>-<variant>`: `argv` with `{variant}` filled in, under
-    that setting's XLA_FLAGS."""
+def xla_variant_jobs(
+    prefix: str, *argv: str, variants: tuple[str, ...] = tuple(XLA_VARIANTS)
+) -> tuple[Job, ...]:
+    """One job per XLA_VARIANTS setting named in `variants` (default: all), named `<prefix>-<variant>`: `argv`
+    with `{variant}` filled in, under that setting's XLA_FLAGS."""
     return tuple(
         Job(f"{prefix}-{name}", tuple(a.replace("{variant}", name) for a in argv),
-            env=(("XLA_FLAGS", flags),) if flags is not None else ())
-        for name, flags in XLA_VARIANTS.items()
+            env=(("XLA_FLAGS", XLA_VARIANTS[name]),) if XLA_VARIANTS[name] is not None else ())
+        for name in variants
     )  # fmt: skip
 
 
@@ -283,13 +285,12 @@ PRESETS: dict[str, Preset] = {
         "seeds, 12,000 steps: 2,000 learning steps after the warm-up), then experiments/compare_runs.py on "
         "the two metrics.csv (every metric bit for bit); under the package's defaults (the concurrent "
         "graph schedule) and under XLA's serial schedule, one job after the other",
-        tuple(
-            Job(f"repeat-{name}", ("bash", "-c", " && ".join((*(
+        xla_variant_jobs(
+            "repeat", "bash", "-c", " && ".join((*(
                 f"{PY} -m cpig_jax.run --env navigation --reward sparse --seeds 2 --steps 12000 "
                 f"--out {{scratch}}/{run}" for run in "ab"),
-                f"{PY} experiments/compare_runs.py {{scratch}}/a {{scratch}}/b"))),
-                env=(("XLA_FLAGS", flags),) if flags is not None else ())
-            for name, flags in (("default", None), ("lhs", XLA_VARIANTS["lhs"]))
+                f"{PY} experiments/compare_runs.py {{scratch}}/a {{scratch}}/b")),
+            variants=("default", "lhs"),
         ),
         sequential=True,
     ),
