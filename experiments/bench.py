@@ -1574,6 +1574,29 @@ def chunk_loops(setup: CensusSetup) -> list[dict]:
     return loop_census(setup.trainer.train_chunk_batch.lower(setup.state, True).compile().as_text())
 
 
+def derived_parts(counts: dict[str, dict], n: int, unroll: int) -> list[tuple[str, dict]]:
+    """census-chunk's derived rows from its parts' counts (`chunk_census`): `outside update` and `per
+    iteration`, for an iteration of `n` updates run `unroll` per trip of its update loop. Counts add up; a
+    critical path does not (the iteration's own covers its updates), so the derived rows have none.
+
+    Rolled (`unroll` 1), the iteration's program holds the update once, as its loop's body: outside update =
+    iteration - update, per iteration = outside update + n x update. Unrolled, XLA fuses across the
+    updates' boundaries (and into the parts around them), so what is outside the updates cannot be told
+    apart: `outside update` is `-` (`--set update_unroll=1` gives it), and `per iteration` is the iteration's
+    own counts where all n updates are in one straight line (`unroll` = n), else `-` (the loop table has
+    the launches per trip)."""
+    update, iteration = counts["update"], counts["iteration"]
+    keys = [k for k in update if k != "critical path"]
+    unknown = dict.fromkeys(keys, "-")
+    if unroll == 1:
+        outside = {k: iteration[k] - update[k] for k in keys}
+        per_iteration = {k: outside[k] + n * update[k] for k in keys}
+    else:
+        outside = unknown
+        per_iteration = {k: iteration[k] for k in keys} if unroll == n else unknown
+    return [("outside update", outside), (f"per iteration ({n} updates)", per_iteration)]
+
+
 def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     """Kernel census of one training iteration, by part: ops in the compiled HLO of each part of the chunk.
 
@@ -1590,11 +1613,11 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     evaluation at the end of each chunk, per chunk, not per iteration).
 
     Counts come from `count_ops` (`fusion(` call sites, dots, custom calls, loops, gathers; the census-update
-    subcommand's), which counts a loop body once: the iteration's program holds `update_unroll` copies of the
-    update (one where the loop is rolled: the body of its scan over `updates_per_step` updates). So `outside
-    update` = iteration - update_unroll x update is what an iteration launches besides its updates (parts
-    fused across their boundaries by XLA, across the unrolled updates too, so not the sum of the parts), and
-    `per iteration` = outside update + updates_per_step x update is the kernel count one iteration launches.
+    subcommand's), which counts a loop body once. With the update loop rolled (`--set update_unroll=1`)
+    `outside update` = iteration - update is what an iteration launches besides its updates (parts fused
+    across their boundaries by XLA, so not the sum of the parts), and `per iteration` = outside update +
+    updates_per_step x update is the kernel count one iteration launches; unrolled, the two are told apart
+    no longer (`derived_parts`).
     Each compiled part also gets its `critical_path` (the longest chain of dependent launches; the iteration's
     covers its scan of updates; the derived rows have none). A second table reads the learning chunk as
     training compiles it (`chunk_loops`, `loop_census`): per loop, what its body launches per trip, unfused
@@ -1619,13 +1642,7 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
             with threefry_lowering(args.threefry_lowering):
                 setup = census_setup(env_name, algo_name, args.seeds, parse_set(args.set))
                 (counts, n), program = chunk_census(setup), chunk_loops(setup)
-            update, unroll = counts["update"], setup.config.update_unroll
-            # counts add up; a critical path does not (the iteration's own covers its updates' scan). The
-            # iteration's program holds `update_unroll` copies of the update (its loop's body), and runs
-            # n / update_unroll trips of them
-            outside = {k: counts["iteration"][k] - unroll * update[k] for k in update if k != "critical path"}
-            per_iteration = {k: outside[k] + n * update[k] for k in outside}
-            derived = [("outside update", outside), (f"per iteration ({n} updates)", per_iteration)]
+            derived = derived_parts(counts, n, setup.config.update_unroll)
             for part, c in [*counts.items(), *derived]:
                 rows.append({"env": env_name, "algo": algo_name, "part": part, **c})
                 row = f"| {env_name} | {algo_name} | {part} | {c['fusion']} | {c['dot']} | {c['custom-call']}"

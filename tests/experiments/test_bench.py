@@ -160,6 +160,29 @@ def test_count_ops_finds_ops_whose_result_type_is_a_long_tuple():
     assert (counts["fusion"], counts["while"], counts["dot"], counts["gather"]) == (2, 1, 1, 0)
 
 
+def test_census_chunk_derived_rows_follow_the_update_loops_unroll():
+    """Hand-made part counts of an iteration of 10 updates: rolled, outside = iteration - update and per
+    iteration = outside + 10 x update; all ten unrolled (XLA fuses across their boundaries, so nothing is
+    subtracted: the iteration holds 10 x 7 fusions less 6 merged), the iteration's own counts and no outside
+    row; partly unrolled, neither (the loop table has those launches)."""
+    from experiments import bench
+
+    def counts(fusion, dot):
+        return {"fusion": fusion, "dot": dot, "custom-call": 0, "while": 0, "gather": 1, "critical path": 9}
+
+    rolled = {"update": counts(7, 2), "iteration": counts(12, 3)}
+    (outside, per_iteration) = bench.derived_parts(rolled, 10, 1)
+    assert outside == ("outside update", {"fusion": 5, "dot": 1, "custom-call": 0, "while": 0, "gather": 0})
+    assert per_iteration[0] == "per iteration (10 updates)"
+    assert per_iteration[1] == {"fusion": 75, "dot": 21, "custom-call": 0, "while": 0, "gather": 10}
+    unrolled = {"update": counts(7, 2), "iteration": counts(69, 21)}
+    (_, outside), (_, per_iteration) = bench.derived_parts(unrolled, 10, 10)
+    assert set(outside.values()) == {"-"} and "critical path" not in per_iteration
+    assert per_iteration == {"fusion": 69, "dot": 21, "custom-call": 0, "while": 0, "gather": 1}
+    (_, outside), (_, per_iteration) = bench.derived_parts(unrolled, 10, 5)
+    assert set(outside.values()) == set(per_iteration.values()) == {"-"}
+
+
 def test_loop_census_counts_each_loop_body_apart_nested_ones_below_their_parent():
     """Hand-made HLO: an entry with one fusion and an outer loop (4 trips) whose body has a dot, an unfused
     copy, a two-branch conditional (one fusion each: both count) and an inner loop (trip count unknown)
