@@ -332,13 +332,13 @@ def run_jobs(preset: Preset, env: dict, out: Path, budget_s: float) -> list[tupl
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     deadline = time.monotonic() + budget_s
-    procs, results = [], []
+    procs, results, scratches = [], [], []
     root = str(out.resolve())  # absolute: a baseline job runs in another directory
     for job in preset.jobs:
         argv = [a.replace("{out}", root) for a in job.argv]
-        if any("{scratch}" in a for a in argv):  # a fresh folder outside <out>: outputs that stay here
-            scratch = tempfile.mkdtemp(prefix=f"device_run-{job.name}-")
-            argv = [a.replace("{scratch}", scratch) for a in argv]
+        if any("{scratch}" in a for a in argv):  # a fresh folder outside <out>: outputs that do not go back
+            scratches.append(tempfile.mkdtemp(prefix=f"device_run-{job.name}-"))
+            argv = [a.replace("{scratch}", scratches[-1]) for a in argv]
         if job.budgeted:
             argv += ["--budget-s", str(int(budget_s))]
         log = logs / f"{job.name}.log"
@@ -362,6 +362,8 @@ def run_jobs(preset: Preset, env: dict, out: Path, budget_s: float) -> list[tupl
                 break
     for job, proc, t0, log, handle in procs:
         results.append(wait_job(job, proc, t0, log, handle, deadline))
+    for scratch in scratches:  # every job is done: its run's checkpoints and buffers would only fill the disk
+        shutil.rmtree(scratch, ignore_errors=True)
     return results
 
 

@@ -213,11 +213,13 @@ def test_a_baseline_tree_alternates_with_this_one_and_runs_from_its_own_director
         log = (out / "logs" / f"{name}.log").read_text()
         assert f"hello from the device in {where}" in log, log
         assert ("# code tree" in log) == (where != REPO)
-    # `{scratch}`: a fresh empty folder per job, outside <out> (a run's outputs that stay on the machine)
+    # `{scratch}`: a fresh empty folder per job, outside <out> (a run's outputs that do not go back), removed
+    # when the preset's jobs are done
     fresh = [(out / "logs" / f"run.{k}.log").read_text().split("with the fresh folder ")[1].split()
              for k in ("tree1", "base1", "base2", "tree2")]  # fmt: skip
     assert all(rest == "[]" for _, rest in fresh) and len({folder for folder, _ in fresh}) == 4
     assert not any(folder.startswith(str(out)) for folder, _ in fresh)
+    assert not any(os.path.exists(folder) for folder, _ in fresh)
 
 
 def test_a_baseline_is_refused_for_reproduction_jobs_and_for_a_tree_without_the_package(tmp_path):
