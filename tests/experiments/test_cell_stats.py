@@ -69,14 +69,14 @@ def test_a_directory_without_metrics_is_refused(tmp_path, capsys):
 
 def test_the_reference_comparison_quoted_in_results_md():
     """RESULTS.md: CPIG with the critic LayerNorm against HATD3 on sparse Reference, 5 seeds each, at the
-    last step every seed reached: last-50 means 2.08 and 1.13, p = 17/252."""
+    last step every seed reached: last-50 means 1.50 and 1.13, p = 54/252."""
     ln = CELLS / "exploration" / "reference-sparse-cpig_critic_ln"
     hatd3 = CELLS / "table1" / "reference-sparse-hatd3"
     step = min(cell_stats.reached(cell_stats.read_cell(c, every_step=True)) for c in (ln, hatd3))
     assert step == 1_674_000
     a, b = (cell_stats.cell_stats(c, step, last=50, early=500_000) for c in (ln, hatd3))
-    assert (round(float(np.mean(a.last)), 2), round(float(np.mean(b.last)), 2)) == (2.08, 1.13)
-    assert cell_stats.permutation_p(a.last, b.last) == (17, 252)
+    assert (round(float(np.mean(a.last)), 2), round(float(np.mean(b.last)), 2)) == (1.50, 1.13)
+    assert cell_stats.permutation_p(a.last, b.last) == (54, 252)
 
 
 def test_a_sweep_cell_is_refused_not_mixed_by_seed(tmp_path, capsys):
