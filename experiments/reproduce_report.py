@@ -157,6 +157,42 @@ def ranking(scores: dict[str, float]) -> list[str]:
     return sorted(finite, key=lambda m: -scores[m])
 
 
+def tie_groups(order: list[str], scores: dict[str, float]) -> list[list[str]]:
+    """`order` (best first, `ranking`'s) cut into runs of methods with the same score: a tie is no order."""
+    groups: list[list[str]] = []
+    for m in order:
+        if groups and scores[m] == scores[groups[-1][0]]:
+            groups[-1].append(m)
+        else:
+            groups.append([m])
+    return groups
+
+
+def ranking_text(order: list[str], scores: dict[str, float]) -> str:
+    """A ranking as the tables print it: `a > b = c` (`=` between methods of the same score), `-` if empty."""
+    return " > ".join(" = ".join(g) for g in tie_groups(order, scores)) or "-"
+
+
+def best_agrees(order: list[str], scores: dict[str, float], expected: str, otherwise: str) -> str:
+    """Whether `expected` (the paper's best) is our best: `yes`; `tied (a = b)` where it shares our best
+    score with other methods (all of them zero, say: no method found the reward); else `otherwise`."""
+    top = tie_groups(order, scores)[0]
+    if expected in top:
+        return "yes" if len(top) == 1 else "tied (" + " = ".join(top) + ")"
+    return otherwise
+
+
+def order_agrees(order: list[str], scores: dict[str, float], theirs: list[str]) -> str:
+    """Whether the paper's order `theirs` (of the same methods) is ours: `yes`; `only up to ties` where it is
+    one of the orders our ties allow; else `no`."""
+    groups = tie_groups(order, scores)
+    if all(len(g) == 1 for g in groups):
+        return "yes" if order == theirs else "no"
+    rank = {m: i for i, g in enumerate(groups) for m in g}
+    ranks = [rank[m] for m in theirs]
+    return "only up to ties" if ranks == sorted(ranks) else "no"
+
+
 def relative_gap(value: float, reference: float) -> float:
     """(value - reference) / |reference|: how far CPIG is above the best baseline, as a fraction."""
     if not (np.isfinite(value) and np.isfinite(reference)) or reference == 0:
@@ -402,27 +438,28 @@ def ranking_rows(layout: Layout, found: dict) -> list[str]:
     lines = ["", "| task | our ranking | paper's ranking | best method agrees | full order agrees |"]
     lines.append("|---|---|---|---|---|")
     for task, methods in found.items():
-        ours = ranking(scores_of(methods))
+        scores = scores_of(methods)
+        ours = ranking(scores)
         if layout.table == "exploration":  # no paper numbers for the variants: our ordering only
-            lines.append(f"| {task} | {' > '.join(ours) or '-'} | - | - | - |")
+            lines.append(f"| {task} | {ranking_text(ours, scores)} | - | - | - |")
             continue
         if layout.table == "ablation":
             # the paper gives no ablation numbers (reference §5); its claim: CPIG beats every variant
-            best = "-" if not ours else ("yes" if ours[0] == "cpig" else f"no (ours: {ours[0]})")
-            lines.append(f"| {task} | {' > '.join(ours) or '-'} | cpig first | {best} | - |")
+            best = best_agrees(ours, scores, "cpig", f"no (ours: {ours[0]})") if ours else "-"
+            lines.append(f"| {task} | {ranking_text(ours, scores)} | cpig first | {best} | - |")
             continue
         paper_scores = REACHER_COVERAGE if layout.table == "reacher" else TABLE1[task]
         common = [m for m in ours if m in paper_scores]
         theirs = ranking({m: paper_scores[m] for m in common})
         if len(common) < 2:
-            lines.append(f"| {task} | {' > '.join(ours) or '-'} | - | - | - |")
+            lines.append(f"| {task} | {ranking_text(ours, scores)} | - | - | - |")
             continue
-        best = "yes" if common[0] == theirs[0] else f"no (paper: {theirs[0]})"
-        order = "yes" if common == theirs else "no"
+        best = best_agrees(common, scores, theirs[0], f"no (paper: {theirs[0]})")
+        order = order_agrees(common, scores, theirs)
         missing = len(paper_scores) - len(common)
         if missing:
             order += f" ({len(common)} of {len(paper_scores)} methods run)"
-        lines.append(f"| {task} | {' > '.join(common)} | {' > '.join(theirs)} | {best} | {order} |")
+        lines.append(f"| {task} | {ranking_text(common, scores)} | {' > '.join(theirs)} | {best} | {order} |")
     return lines
 
 
@@ -436,7 +473,7 @@ def gap_rows(layout: Layout, found: dict) -> list[str]:
         "| task | CPIG | best other (ours) | gap (ours) | paper: CPIG | paper: best baseline | gap (paper) |",
         "|---|---:|---|---:|---:|---|---:|",
     ]
-    ours_table, paper_table = {}, {}
+    ours_table, paper_table, with_gap = {}, {}, []
     for task, methods in found.items():
         scores = scores_of(methods)
         other = best_other(scores, "cpig")
@@ -452,11 +489,14 @@ def gap_rows(layout: Layout, found: dict) -> list[str]:
             f"| {task} | {fmt(scores['cpig'])} | {other[0]} {fmt(other[1])} | {pct(gap)} | {p_text} |"
         )
         ours_table[task], paper_table[task] = scores, paper
-    if ours_table:
+        if np.isfinite(gap):  # a best other of 0 (no method earned anything) gives no gap: left out
+            with_gap.append(task)
+    if with_gap:
+        ours_gaps, paper_gaps = ({t: table[t] for t in with_gap} for table in (ours_table, paper_table))
         lines.append(
-            f"| average of the per-task gaps ({plural(len(ours_table), 'task')}) | | | "
-            f"{pct(mean_of_gaps(ours_table))} "
-            f"| | | {pct(mean_of_gaps(paper_table))} |"
+            f"| average of the per-task gaps ({plural(len(with_gap), 'task')}) | | | "
+            f"{pct(mean_of_gaps(ours_gaps))} "
+            f"| | | {pct(mean_of_gaps(paper_gaps))} |"
         )
     if layout.table == "table1":
         # Over the methods with paper numbers (reference §5 has none for MAT): both sides compare one set.

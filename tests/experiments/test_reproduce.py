@@ -47,6 +47,26 @@ def test_last_evaluation_mean_std_per_cell_and_per_sweep_point(tmp_path):
     assert rr.relative_gap(-4.8, -16.9) == pytest.approx(12.1 / 16.9)  # negative returns: |best|
 
 
+def test_rankings_print_ties_and_claim_no_agreement_from_them():
+    """Equal scores are a tie, not an order: all-zero cells (no method earned the reward) agree with no
+    paper ranking; a paper order that our ties allow agrees only up to them."""
+    scores = {"cpig": 0.0, "hatd3": 0.0, "hasac": 0.0}
+    order = rr.ranking(scores)
+    assert rr.ranking_text(order, scores) == "cpig = hatd3 = hasac"
+    assert rr.best_agrees(order, scores, "cpig", "no") == "tied (cpig = hatd3 = hasac)"
+    assert rr.order_agrees(order, scores, ["cpig", "hatd3", "hasac"]) == "only up to ties"
+    scores = {"a": 3.0, "b": 1.0, "c": 1.0, "d": 0.5}
+    order = rr.ranking(scores)
+    assert rr.ranking_text(order, scores) == "a > b = c > d"
+    assert rr.best_agrees(order, scores, "a", "no") == "yes"
+    assert rr.best_agrees(order, scores, "b", "no (paper: b)") == "no (paper: b)"
+    assert rr.order_agrees(order, scores, ["a", "c", "b", "d"]) == "only up to ties"
+    assert rr.order_agrees(order, scores, ["b", "a", "c", "d"]) == "no"
+    distinct = {"a": 2.0, "b": 1.0}
+    assert rr.order_agrees(rr.ranking(distinct), distinct, ["a", "b"]) == "yes"
+    assert rr.ranking_text([], {}) == "-"
+
+
 def test_paper_average_claim_arithmetic():
     cpig, name, best, gap = rr.gap_of_averages(rr.TABLE1)
     assert (round(cpig, 2), name, round(best, 2)) == (291.98, "hasac", 244.3)  # the paper writes 291.9
@@ -77,8 +97,8 @@ def test_table1_report_rows_sum_scale_ranking_and_gap(tmp_path):
     team = rr.report(dataclasses.replace(layout, return_scale="team_mean"), cells, write_figures=False)
     assert "| navigation | cpig | all, r=0.3 | 200 | 2 | 5.00 +- 1.00 | 19.3 |" in team
     assert "ours (team mean scale)" in team and "ours (paper scale)" in text
-    # ours cpig > hatd3 > hasac > mappo; the paper's cpig > hasac > hatd3 > mappo
-    assert "| navigation | cpig > hatd3 > hasac > mappo | cpig > hasac > hatd3 > mappo | yes | no |" in text
+    # ours cpig > hatd3 > hasac = mappo (both 1.0: a tie is no order); the paper's cpig > hasac > hatd3 > mappo
+    assert "| navigation | cpig > hatd3 > hasac = mappo | cpig > hasac > hatd3 > mappo | yes | no |" in text
     assert "| hopper_3x1 | cpig > hatd3 | cpig > hatd3 | yes | yes (2 of 4 methods run) |" in text
     # gaps: (5 - 3) / 3 and (-10 - -20) / 20; the paper's (19.3 - 10.4) / 10.4 and (-4.8 - -16.9) / 16.9
     assert "| navigation | 15.00 | hatd3 9.00 | +66.7% | 19.3 | hasac 10.4 | +85.6% |" in text
