@@ -97,7 +97,7 @@ def test_table1_report_rows_sum_scale_ranking_and_gap(tmp_path):
     team = rr.report(dataclasses.replace(layout, return_scale="team_mean"), cells, write_figures=False)
     assert "| navigation | cpig | all, r=0.3 | 200 | 2 | 5.00 +- 1.00 | 19.3 |" in team
     assert "ours (team mean scale)" in team and "ours (paper scale)" in text
-    # ours cpig > hatd3 > hasac = mappo (both 1.0: a tie is no order); the paper's cpig > hasac > hatd3 > mappo
+    # ours cpig > hatd3 > hasac = mappo (both 1.0: a tie, no order); the paper's cpig > hasac > hatd3 > mappo
     assert "| navigation | cpig > hatd3 > hasac = mappo | cpig > hasac > hatd3 > mappo | yes | no |" in text
     assert "| hopper_3x1 | cpig > hatd3 | cpig > hatd3 | yes | yes (2 of 4 methods run) |" in text
     # gaps: (5 - 3) / 3 and (-10 - -20) / 20; the paper's (19.3 - 10.4) / 10.4 and (-4.8 - -16.9) / 16.9
