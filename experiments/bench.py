@@ -1017,13 +1017,22 @@ PATTERNS = {
 
 
 def count_ops(hlo_text: str) -> dict[str, int]:
-    """Op counts of a compiled HLO module's text (every computation: fused bodies are not counted apart,
-    since `fusion(` call sites are what launch)."""
-    lines = [ln for ln in hlo_text.splitlines() if not ln.lstrip().startswith("%fused") or "fusion(" in ln]
-    text = "\n".join(lines)
+    """Op counts of a compiled HLO module's text: fusions, matmuls, custom calls and loops where they launch,
+    i.e. outside fused computations (a fusion's body runs inside its one launch, so a matmul the CPU fuses
+    with its bias and activation is the fusion's launch, not a second one); gathers anywhere, fused or not;
+    every instruction for `instructions`."""
+    comps, _ = hlo_computations(hlo_text)
+    bodies = fused_bodies(comps)
+    text = "\n".join(ln for name, lines in comps.items() if name not in bodies for ln in lines)
     counts = {name: len(re.findall(pattern, text, re.MULTILINE)) for name, pattern in PATTERNS.items()}
+    counts["gather"] = len(re.findall(PATTERNS["gather"], hlo_text, re.MULTILINE))
     counts["instructions"] = sum(1 for ln in hlo_text.splitlines() if " = " in ln)
     return counts
+
+
+def fused_bodies(comps: dict[str, list[str]]) -> set[str]:
+    """The computations that fusions call (`calls=` of a `fusion(` line): code that runs inside a launch."""
+    return {c for lines in comps.values() for ln in lines if " fusion(" in ln for c in _CALLS.findall(ln)}
 
 
 def update_config(env_name: str, algo_name: str, overrides: dict | None = None) -> Config:
@@ -1226,7 +1235,7 @@ def traffic(hlo_text: str) -> dict[str, tuple[int, int]]:
             m = _DEF.match(line)
             if m:
                 types[m.group(1)] = m.group(2)
-    fused = {c for lines in comps.values() for ln in lines if " fusion(" in ln for c in _CALLS.findall(ln)}
+    fused = fused_bodies(comps)
     out = {kind: (0, 0) for kind in TRAFFIC_KINDS}
     for name, lines in comps.items():
         if name in fused:

@@ -160,6 +160,29 @@ def test_count_ops_finds_ops_whose_result_type_is_a_long_tuple():
     assert (counts["fusion"], counts["while"], counts["dot"], counts["gather"]) == (2, 1, 1, 0)
 
 
+def test_count_ops_counts_a_matmul_inside_a_fusion_once():
+    """The CPU fuses a matmul with its bias add: one launch, the fusion's. Only the entry's own dot is a
+    second matmul launch; a gather counts wherever it is, its fusion's body included."""
+    from experiments import bench
+
+    hlo = """%fused_computation (p0: f32[2,2], p1: f32[2,2], p2: f32[2]) -> f32[2,2] {
+  %p0 = f32[2,2]{1,0} parameter(0)
+  %p1 = f32[2,2]{1,0} parameter(1)
+  %dot.1 = f32[2,2]{1,0} dot(%p0, %p1), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+  %gather.1 = f32[2]{0} gather(%p2, %i), offset_dims={}, slice_sizes={1}
+  ROOT %add.1 = f32[2,2]{1,0} add(%dot.1, %b)
+}
+
+ENTRY %main.2 (a: f32[2,2], b: f32[2,2]) -> f32[2,2] {
+  %a = f32[2,2]{1,0} parameter(0)
+  %b = f32[2,2]{1,0} parameter(1)
+  %fusion.1 = f32[2,2]{1,0} fusion(%a, %b), kind=kOutput, calls=%fused_computation
+  ROOT %dot.2 = f32[2,2]{1,0} dot(%fusion.1, %b), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+}"""
+    counts = bench.count_ops(hlo)
+    assert (counts["fusion"], counts["dot"], counts["gather"], counts["while"]) == (1, 1, 1, 0)
+
+
 def test_census_chunk_derived_rows_follow_the_update_loops_unroll():
     """Hand-made part counts of an iteration of 10 updates: rolled, outside = iteration - update and per
     iteration = outside + 10 x update; all ten unrolled (XLA fuses across their boundaries, so nothing is
