@@ -1571,6 +1571,8 @@ def chunk_census(setup: CensusSetup) -> tuple[dict[str, dict[str, int]], int]:
         "buffer write": compiled_ops(write, state, actions, ts),
         "sample": compiled_ops(sample, state, key),
         "update": compiled_ops(update, state, batch, key),
+        # what the update loop runs under update_metrics=last: the learner only, the metric code dropped
+        "update, no metrics": compiled_ops(lambda s, b, k: update(s, b, k)[0], state, batch, key),
         "iteration": compiled_ops(iteration, state),
         "evaluate": compiled_ops(evaluate, state, key),
     }
@@ -1583,13 +1585,19 @@ def chunk_loops(setup: CensusSetup) -> list[dict]:
     return loop_census(setup.trainer.train_chunk_batch.lower(setup.state, True).compile().as_text())
 
 
-def derived_parts(counts: dict[str, dict], n: int, unroll: int) -> list[tuple[str, dict]]:
+def derived_parts(
+    counts: dict[str, dict], n: int, unroll: int, metrics: str = "mean"
+) -> list[tuple[str, dict]]:
     """census-chunk's derived rows from its parts' counts (`chunk_census`): `outside update` and `per
-    iteration`, for an iteration of `n` updates run `unroll` per trip of its update loop. Counts add up; a
+    iteration`, for an iteration of `n` updates run `unroll` per trip of its update loop, whose train metrics
+    are every update's (`metrics` "mean") or the last update's ("last": the loop runs the first n - 1
+    updates without their metric code, `update, no metrics`, and the last one after it). Counts add up; a
     critical path does not (the iteration's own covers its updates), so the derived rows have none.
 
-    Rolled (`unroll` 1), the iteration's program holds the update once, as its loop's body: outside update =
-    iteration - update, per iteration = outside update + n x update. Unrolled, XLA fuses across the
+    Rolled (`unroll` 1), the iteration's program holds the update once as its loop's body ("mean"; outside
+    update = iteration - update, per iteration = outside update + n x update), or the metric-free update as
+    the loop's body and the full one after the loop ("last"; outside update = iteration - both, per
+    iteration = outside update + (n - 1) x the metric-free one + the full one). Unrolled, XLA fuses across the
     updates' boundaries (and into the parts around them), so what is outside the updates cannot be told
     apart: `outside update` is `-` (`--set update_unroll=1` gives it), and `per iteration` is the iteration's
     own counts where all n updates are in one straight line (`unroll` = n), else `-` (the loop table has
@@ -1597,9 +1605,11 @@ def derived_parts(counts: dict[str, dict], n: int, unroll: int) -> list[tuple[st
     update, iteration = counts["update"], counts["iteration"]
     keys = [k for k in update if k != "critical path"]
     unknown = dict.fromkeys(keys, "-")
+    last = metrics == "last" and n > 1
+    looped = counts["update, no metrics"] if last else update
     if unroll == 1:
-        outside = {k: iteration[k] - update[k] for k in keys}
-        per_iteration = {k: outside[k] + n * update[k] for k in keys}
+        outside = {k: iteration[k] - looped[k] - (update[k] if last else 0) for k in keys}
+        per_iteration = {k: outside[k] + (n - 1) * looped[k] + update[k] for k in keys}
     else:
         outside = unknown
         per_iteration = {k: iteration[k] for k in keys} if unroll == n else unknown
@@ -1618,15 +1628,17 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     `updates_per_step` batches drawn up front, `ReplayBuffer.sample`, vmapped); `update` (ONE gradient
     update, `algo.update`; an iteration runs `updates_per_step` of them in a scan, `update_unroll` per trip:
     as on a GPU, whose default puts all of them in one straight-line program; `--set update_unroll=1` for
-    the rolled loop); `iteration` (the whole iteration as the chunk's scan body runs it); `evaluate` (the
-    evaluation at the end of each chunk, per chunk, not per iteration).
+    the rolled loop); `update, no metrics` (the same update returning only the learner, XLA dropping the
+    code of its metrics: what the loop runs for all but the last update under the default
+    `update_metrics=last`); `iteration` (the whole iteration as the chunk's scan body runs it); `evaluate`
+    (the evaluation at the end of each chunk, per chunk, not per iteration).
 
     Counts come from `count_ops` (`fusion(` call sites, dots, custom calls, loops, gathers; the census-update
     subcommand's), which counts a loop body once. With the update loop rolled (`--set update_unroll=1`)
-    `outside update` = iteration - update is what an iteration launches besides its updates (parts fused
-    across their boundaries by XLA, so not the sum of the parts), and `per iteration` = outside update +
-    updates_per_step x update is the kernel count one iteration launches; unrolled, the two are told apart
-    no longer (`derived_parts`).
+    `outside update` = the iteration less its updates' code is what an iteration launches besides its
+    updates (parts fused across their boundaries by XLA, so not the sum of the parts), and `per iteration`
+    = outside update + the updates is the kernel count one iteration launches; unrolled, the two are told
+    apart no longer (`derived_parts`).
     Each compiled part also gets its `critical_path` (the longest chain of dependent launches; the iteration's
     covers its scan of updates; the derived rows have none). A second table reads the learning chunk as
     training compiles it (`chunk_loops`, `loop_census`): per loop, what its body launches per trip, unfused
@@ -1651,7 +1663,7 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
             with threefry_lowering(args.threefry_lowering):
                 setup = census_setup(env_name, algo_name, args.seeds, parse_set(args.set))
                 (counts, n), program = chunk_census(setup), chunk_loops(setup)
-            derived = derived_parts(counts, n, setup.config.update_unroll)
+            derived = derived_parts(counts, n, setup.config.update_unroll, setup.config.update_metrics)
             for part, c in [*counts.items(), *derived]:
                 rows.append({"env": env_name, "algo": algo_name, "part": part, **c})
                 row = f"| {env_name} | {algo_name} | {part} | {c['fusion']} | {c['dot']} | {c['custom-call']}"

@@ -263,6 +263,14 @@ PRESETS: dict[str, Preset] = {
         train_set_jobs("intention_codes", ("updated", "previous")),
         sequential=True,
     ),
+    "update-metrics": Preset(
+        "which updates give an iteration's train metrics, against the real loop's iteration (bench.py "
+        "train: CPIG on dense Navigation, 100 iterations of 10 envs x 10 updates, 1 and 5 seeds), one job "
+        "after the other: update_metrics mean (every update computes its metrics) and last (the default: "
+        "only the last one does, XLA drops the metric code of the other nine)",
+        train_set_jobs("update_metrics", ("mean", "last")),
+        sequential=True,
+    ),
     "update-unroll": Preset(
         "the update loop's unroll against the real loop's iteration (bench.py train: CPIG on dense "
         "Navigation, 100 iterations of 10 envs x 10 updates, 5 seeds), one job after the other: "

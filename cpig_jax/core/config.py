@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from cpig_jax.algos import registry
-from cpig_jax.core.settings import MATMUL_PRECISIONS, SHARED_TRACED, ConfigError, SharedFields
+from cpig_jax.core.settings import MATMUL_PRECISIONS, SHARED_TRACED, UPDATE_METRICS, ConfigError, SharedFields
 
 MPE_ENVS = ("navigation", "reference")
 
@@ -251,6 +251,8 @@ def validate(config: Config) -> Config:
             f"eval_every={config.eval_every}: must be a multiple of n_envs={config.n_envs} "
             "(one chunk = eval_every / n_envs iterations)"
         )
+    if config.update_metrics not in UPDATE_METRICS:
+        raise ConfigError(f"update_metrics={config.update_metrics!r}: allowed: {', '.join(UPDATE_METRICS)}")
     if config.matmul_precision not in MATMUL_PRECISIONS:
         raise ConfigError(
             f"matmul_precision={config.matmul_precision!r}: allowed: {', '.join(MATMUL_PRECISIONS)}"

@@ -26,6 +26,7 @@ SELECTIONS = (
 # default (TF32 tensor cores for float32 on recent NVIDIA GPUs, float32 on CPU), float32 throughout, or
 # bfloat16 inputs with float32 accumulation (a choice: the reference implementations use float32/TF32).
 MATMUL_PRECISIONS = ("default", "float32", "bfloat16")
+UPDATE_METRICS = ("last", "mean")  # which of an iteration's updates give its train metrics
 
 
 class ConfigError(ValueError):
@@ -114,6 +115,10 @@ class SharedFields:
     # concurrent schedule can overlap one update's steps with the next one's where they are independent);
     # 0: all of them on a GPU, 1 elsewhere (`cpig_jax.core.trainer.update_unroll`)
     update_unroll: int = 0
+    # which of an iteration's updates give its train metrics (UPDATE_METRICS; losses, q_mean, ...): "last"
+    # (the last update's, so XLA drops the metric code of the others: fewer kernels per update, the same
+    # learning) or "mean" (the mean over all of them); either way a chunk's row averages its iterations
+    update_metrics: str = "last"
     warmup_steps: int = (
         10_000  # random actions, no updates, until this many env steps (rounded up to a chunk)
     )

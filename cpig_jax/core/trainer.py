@@ -167,6 +167,23 @@ def update_unroll(config: Config, backend: str | None = None) -> int:
     return config.updates_per_step if (backend or jax.default_backend()) == "gpu" else 1
 
 
+def run_updates(update: Callable, learner: Any, xs: Any, unroll: int, metrics: str) -> tuple[Any, dict]:
+    """An iteration's updates, `update(learner, x) -> (learner, metrics)` for each x of `xs` (leading axis:
+    the updates) in order, `unroll` of them per trip of the loop (the same updates), and their metrics by
+    `metrics` (UPDATE_METRICS): "mean" the mean over the updates; "last" the last update's, where the loop
+    runs all but the last without returning metrics, so XLA drops the code that computes only them (CPIG's
+    update: 30 of its 285 launches, BENCHMARKS.md)."""
+    n = jax.tree.leaves(xs)[0].shape[0]
+    if metrics == "mean" or n == 1:
+        learner, per_update = jax.lax.scan(update, learner, xs, unroll=unroll)
+        return learner, jax.tree.map(jnp.mean, per_update)
+    head, last = jax.tree.map(lambda x: x[:-1], xs), jax.tree.map(lambda x: x[-1], xs)
+    learner, _ = jax.lax.scan(
+        lambda carry, x: (update(carry, x)[0], None), learner, head, unroll=unroll >= n or unroll
+    )
+    return update(learner, last)
+
+
 def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
     """The training program of one run (`Trainer`: init, train_chunk, evaluate, batched jitted versions).
 
@@ -266,9 +283,9 @@ def make_trainer(config: Config, env: MultiAgentEnv) -> Trainer:
             batch, update_key = xs
             return algo.update(learner, batch, update_key, hp)
 
-        # `unroll` updates per trip of the loop (it divides updates_per_step): the same updates
-        learner, metrics = jax.lax.scan(one_update, learner, (batches, update_keys), unroll=unroll)
-        return learner, {**no_metrics(), **jax.tree.map(jnp.mean, metrics)}
+        xs, which = (batches, update_keys), config.update_metrics
+        learner, metrics = run_updates(one_update, learner, xs, unroll, which)
+        return learner, {**no_metrics(), **metrics}
 
     def no_metrics() -> dict:
         """Zeros for every metric the algorithm names (the behaviour metrics too: a chunk's own

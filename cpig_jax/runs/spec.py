@@ -52,8 +52,8 @@ FLAG_FIELDS = {
 }
 # Fields a checkpoint's identity leaves out: --steps may extend a run on resume; the matmul precision moves
 # the rounding only (as another device does), and checkpoints written before it existed still resume; the
-# update loop's unroll runs the same updates.
-HASH_EXEMPT = ("total_steps", "matmul_precision", "update_unroll")
+# update loop's unroll runs the same updates, and which of them give the train metrics changes no update.
+HASH_EXEMPT = ("total_steps", "matmul_precision", "update_unroll", "update_metrics")
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")
 

@@ -27,6 +27,9 @@ OFF_POLICY = [
     "--env", "navigation", "--steps", "3000", "--seeds", "1", "--eval-every", "1000", "--eval-episodes", "2",
     "--n-envs", "10", "--set", "warmup_steps=1000", "--set", "batch_size=32", "--set", "buffer_size=10000",
     "--set", "updates_per_step=2", "--checkpoint-every", "100000", *OLD_SPARSE,
+    # the files' losses are the mean over an iteration's updates (the default since: the last update's,
+    # the same learning, tests/core/test_trainer.py)
+    "--set", "update_metrics=mean",
 ]  # fmt: skip
 RUNS = {
     "cpig": [

@@ -1,5 +1,7 @@
 """Trainer: seeds in a batch equal seeds alone; a sweep is one vmapped call; warm-up and learning chunks."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -113,6 +115,51 @@ def test_an_unrolled_update_loop_runs_the_same_updates(trainer):
     assert float(metrics[-1]["critic_loss"][0]) > 0.0  # the learning chunk updated
     assert_trees_close(state.learner, rolled_state.learner, rtol=1e-5, atol=1e-6)
     assert_trees_close(metrics[-1], rolled_metrics[-1], rtol=1e-4, atol=1e-5)
+
+
+def test_the_train_metrics_of_the_last_update_leave_the_learning_as_it_is(trainer):
+    """The default `update_metrics=last` (the fixture's) and "mean" run the same updates: the learners agree
+    to float32 rounding (two programs); only the logged losses differ, the last update's against the mean
+    of both. An unknown value is refused, naming the allowed ones."""
+    from cpig_jax.core.config import ConfigError, validate
+
+    assert trainer.config.update_metrics == "last"
+    mean = make_trainer(Config(**{**TINY, "update_metrics": "mean"}), ToyEnv(episode_length=5))
+    hp = make_hparams(trainer.config)
+    last_state, last_metrics = run_chunks(trainer, [4], [hp])
+    state, metrics = run_chunks(mean, [4], [hp])
+    assert_trees_close(state.learner, last_state.learner, rtol=1e-5, atol=1e-6)
+    assert float(metrics[-1]["critic_loss"][0]) != float(last_metrics[-1]["critic_loss"][0])
+    with pytest.raises(ConfigError, match=r"^update_metrics='every': allowed: last, mean$"):
+        validate(Config(update_metrics="every"))
+
+
+@pytest.mark.parametrize("unroll", [1, 2, 4])
+def test_the_last_updates_metrics_drop_the_metric_code_of_the_others(unroll):
+    """`update_metrics`: "mean" gives the mean of the updates' metrics, "last" the last update's, both after
+    the same updates (here a running sum over 1, 2, 3, 4). A metric computed by a sort only for the metrics
+    stays in the rolled loop's body under "mean"; under "last" the loop runs the first three updates without
+    it (XLA drops it) and the fourth once after the loop."""
+    from cpig_jax.core.trainer import run_updates
+
+    def update(total, x):
+        return total + x, {"x": x, "sorted": jnp.sort(jnp.arange(8.0) * total)[-1]}
+
+    xs = jnp.arange(1.0, 5.0)
+    programs = {}
+    for mode in ("mean", "last"):
+        fn = jax.jit(lambda xs, mode=mode: run_updates(update, jnp.float32(0.0), xs, unroll, mode))
+        total, metrics = fn(xs)
+        assert float(total) == 10.0
+        assert float(metrics["x"]) == (2.5 if mode == "mean" else 4.0)
+        assert float(metrics["sorted"]) == (7 * (0 + 1 + 3 + 6) / 4 if mode == "mean" else 7 * 6.0)
+        programs[mode] = fn.lower(xs).compile().as_text()
+    if unroll == 1:  # a rolled loop: which program has the sort inside its loop's body
+        for mode, inside in (("mean", True), ("last", False)):
+            text = programs[mode]
+            body = re.search(r"body=(%[^\s,]+)", text).group(1)
+            body_text = text.split(f"\n{body} ", 1)[1].split("\n}", 1)[0]
+            assert ("sort(" in body_text) == inside, mode
 
 
 def test_update_unroll_must_divide_the_updates_of_an_iteration_and_its_default_unrolls_them_on_a_gpu():

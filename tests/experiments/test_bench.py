@@ -204,6 +204,12 @@ def test_census_chunk_derived_rows_follow_the_update_loops_unroll():
     assert per_iteration == {"fusion": 69, "dot": 21, "custom-call": 0, "while": 0, "gather": 1}
     (_, outside), (_, per_iteration) = bench.derived_parts(unrolled, 10, 5)
     assert set(outside.values()) == set(per_iteration.values()) == {"-"}
+    # update_metrics=last, rolled: the loop's body is the metric-free update (5 fusions, 2 dots), the
+    # full update (7, 2) runs once after the loop, inside the iteration's program (12 + 7 + 5 = 24)
+    last = {"update": counts(7, 2), "update, no metrics": counts(5, 2), "iteration": counts(24, 5)}
+    (_, outside), (_, per_iteration) = bench.derived_parts(last, 10, 1, "last")
+    assert (outside["fusion"], outside["dot"]) == (12, 1)
+    assert (per_iteration["fusion"], per_iteration["dot"]) == (12 + 9 * 5 + 7, 1 + 9 * 2 + 2)
 
 
 def test_loop_census_counts_each_loop_body_apart_nested_ones_below_their_parent():

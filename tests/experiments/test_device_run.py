@@ -180,6 +180,17 @@ def test_the_update_unroll_preset_times_each_unroll_at_five_seeds_then_the_real_
     assert "-m cpig_jax.run --env navigation --reward sparse --seeds 5" in run and "update_unroll=10" in run
 
 
+def test_the_update_metrics_preset_times_both_choices_one_after_the_other():
+    from cpig_jax.core.settings import UPDATE_METRICS
+
+    preset = device_run.PRESETS["update-metrics"]
+    assert preset.sequential and [j.name for j in preset.jobs] == [f"train-{m}" for m in ("mean", "last")]
+    assert set(UPDATE_METRICS) == {"mean", "last"}
+    for job in preset.jobs:
+        argv = " ".join(job.argv)
+        assert f"--set update_metrics={job.name[6:]}" in argv and "--updates-per-step 10" in argv
+
+
 def test_the_repeat_preset_runs_one_command_twice_then_compares_them_under_each_schedule():
     preset = device_run.PRESETS["repeat"]
     assert preset.sequential and [j.name for j in preset.jobs] == ["repeat-default", "repeat-lhs"]
