@@ -1571,11 +1571,12 @@ def chunk_census(setup: CensusSetup) -> tuple[dict[str, dict[str, int]], int]:
         "buffer write": compiled_ops(write, state, actions, ts),
         "sample": compiled_ops(sample, state, key),
         "update": compiled_ops(update, state, batch, key),
-        # what the update loop runs under update_metrics=last: the learner only, the metric code dropped
-        "update, no metrics": compiled_ops(lambda s, b, k: update(s, b, k)[0], state, batch, key),
         "iteration": compiled_ops(iteration, state),
         "evaluate": compiled_ops(evaluate, state, key),
     }
+    if config.update_metrics == "last" and config.updates_per_step > 1:
+        # what the update loop runs for all but the last update: the learner only, the metric code dropped
+        counts["update, no metrics"] = compiled_ops(lambda s, b, k: update(s, b, k)[0], state, batch, key)
     return counts, config.updates_per_step
 
 
@@ -1628,10 +1629,11 @@ def run_census_chunk(args: argparse.Namespace) -> list[dict]:
     `updates_per_step` batches drawn up front, `ReplayBuffer.sample`, vmapped); `update` (ONE gradient
     update, `algo.update`; an iteration runs `updates_per_step` of them in a scan, `update_unroll` per trip:
     as on a GPU, whose default puts all of them in one straight-line program; `--set update_unroll=1` for
-    the rolled loop); `update, no metrics` (the same update returning only the learner, XLA dropping the
-    code of its metrics: what the loop runs for all but the last update under the default
-    `update_metrics=last`); `iteration` (the whole iteration as the chunk's scan body runs it); `evaluate`
-    (the evaluation at the end of each chunk, per chunk, not per iteration).
+    the rolled loop); `update, no metrics` (where the loop runs it: under the default `update_metrics=last`
+    with more than one update per iteration, the same update returning only the learner, XLA dropping the
+    code of its metrics, which all but the last update run); `iteration` (the whole iteration as the
+    chunk's scan body runs it); `evaluate` (the evaluation at the end of each chunk, per chunk, not per
+    iteration).
 
     Counts come from `count_ops` (`fusion(` call sites, dots, custom calls, loops, gathers; the census-update
     subcommand's), which counts a loop body once. With the update loop rolled (`--set update_unroll=1`)

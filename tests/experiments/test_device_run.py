@@ -187,8 +187,8 @@ def test_the_update_metrics_preset_times_both_choices_one_after_the_other():
     assert preset.sequential and [j.name for j in preset.jobs] == [f"train-{m}" for m in ("mean", "last")]
     assert set(UPDATE_METRICS) == {"mean", "last"}
     for job in preset.jobs:
-        argv = " ".join(job.argv)
-        assert f"--set update_metrics={job.name[6:]}" in argv and "--updates-per-step 10" in argv
+        argv, choice = " ".join(job.argv), job.name.removeprefix("train-")
+        assert f"--set update_metrics={choice}" in argv and "--updates-per-step 10" in argv
 
 
 def test_the_repeat_preset_runs_one_command_twice_then_compares_them_under_each_schedule():
