@@ -178,9 +178,8 @@ def run_updates(update: Callable, learner: Any, xs: Any, unroll: int, metrics: s
         learner, per_update = jax.lax.scan(update, learner, xs, unroll=unroll)
         return learner, jax.tree.map(jnp.mean, per_update)
     head, last = jax.tree.map(lambda x: x[:-1], xs), jax.tree.map(lambda x: x[-1], xs)
-    learner, _ = jax.lax.scan(
-        lambda carry, x: (update(carry, x)[0], None), learner, head, unroll=unroll >= n or unroll
-    )
+    quiet = lambda carry, x: (update(carry, x)[0], None)  # noqa: E731
+    learner, _ = jax.lax.scan(quiet, learner, head, unroll=True if unroll >= n else unroll)
     return update(learner, last)
 
 
